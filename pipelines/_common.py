@@ -260,6 +260,11 @@ def run_method(method: Method, pairs: Sequence[tuple[str, str]], job: str, setti
     return MethodRun(method, records, len(missing), len(pairs) - len(missing), cache.path)
 
 
+def cache_counts(runs: Sequence[MethodRun]) -> dict[str, dict[str, int]]:
+    """{method label: {"computed": n, "cached": n}}: what a run recomputed and what it reused."""
+    return {r.method.label: {"computed": r.computed, "cached": r.cached} for r in runs}
+
+
 def method_summary(run: MethodRun, **settings: Any) -> dict:
     """The per-method block of results.json."""
     thresholds = list({repr(e.get("match_threshold")): e.get("match_threshold") for _, e in run.records.values()}

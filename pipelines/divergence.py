@@ -359,7 +359,7 @@ def main(outputs: str | Path, methods: str | Sequence[str] = "sgformer,sift", da
                 len(keys), sum(r.computed for r in runs), sum(r.cached for r in runs),
                 ", ".join(f"{lbl} {_mean_ea(per_pair[lbl]):.0f} px²" for lbl in labels), path)
     return {"results": results, "table": md, "results_path": path, "figures": figures,
-            "runs": {r.method.label: {"computed": r.computed, "cached": r.cached} for r in runs}}
+            "runs": C.cache_counts(runs)}
 
 
 def cli(argv: list[str] | None = None) -> dict:

@@ -265,8 +265,7 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
                                                        for t in TABLE_THRESHOLDS) for lbl, r in results.items())
     logger.info("HPatches: %d methods x %d pairs (%d computed, %d cached): %s; wrote %s", len(runs), len(pairs),
                 sum(r.computed for r in runs), sum(r.cached for r in runs), summary, path)
-    return {"results": results, "table": md, "runs": {r.method.label: {"computed": r.computed, "cached": r.cached}
-                                                       for r in runs}, "results_path": path}
+    return {"results": results, "table": md, "runs": C.cache_counts(runs), "results_path": path}
 
 
 def cli(argv: list[str] | None = None) -> dict:

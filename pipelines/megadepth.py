@@ -363,7 +363,7 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
                 "images): %s; wrote %s", len(runs), len(pairs), sum(r.computed for r in runs),
                 sum(r.cached for r in runs), stats["pairs_missing_images"], summary, path)
     return {"results": results, "table": md, "stats": stats, "results_path": path,
-            "runs": {r.method.label: {"computed": r.computed, "cached": r.cached} for r in runs}}
+            "runs": C.cache_counts(runs)}
 
 
 def cli(argv: list[str] | None = None) -> dict:
