@@ -217,9 +217,11 @@ class LoFTRMatcher(_TorchMatcher):
         config = copy.deepcopy(default_cfg)
         state = payload
         if isinstance(payload, dict):
-            for key in ("config", "kornia_config", "loftr_config"):
-                if isinstance(payload.get(key), dict):
-                    _deep_update(config, copy.deepcopy(payload[key]))
+            # kornia-style {"config"...} files, or this package's trainer checkpoints (conf.kornia_config)
+            for source in (payload, payload.get("conf") if isinstance(payload.get("conf"), dict) else {}):
+                key = next((k for k in ("config", "kornia_config", "loftr_config") if isinstance(source.get(k), dict)), None)
+                if key:
+                    _deep_update(config, copy.deepcopy(source[key]))
                     break
             for key in ("state_dict", "model"):
                 if isinstance(payload.get(key), dict):

@@ -140,3 +140,43 @@ def test_recipes_and_ablation_overrides():
         warnings.simplefilter("ignore")
         m = sgformer_hloc.build_model(preset="tiny", tsa_attention="linear", tsa_rope=False)
     assert m.conf["tsa_attention"] == "linear" and m.conf["tsa_rope"] is False
+
+
+def test_recipe_base_layers_and_fine_tune_recipe(tmp_path):
+    ft = load_config("homography_tiny_cpu_ft")
+    base = load_config("homography_tiny_cpu")
+    assert ft["init_weights"] and ft["output_dir"] != base["output_dir"]
+    assert ft["num_threads"] == base["num_threads"] and ft["val"] == base["val"]  # inherited
+    assert ft["data"]["train"][0]["viewpoint"]["scale"] == [0.6, 1.7]  # lists replaced, not merged
+    (tmp_path / "a.yaml").write_text(f"base: {tmp_path / 'b.yaml'}\n")
+    (tmp_path / "b.yaml").write_text(f"base: {tmp_path / 'a.yaml'}\n")
+    with pytest.raises(ValueError, match="cycle"):
+        load_config(tmp_path / "a.yaml")
+
+
+def test_loftr_baseline_trains_and_loads_as_loftr_matcher(image_dir, tmp_path):
+    """kornia's LoFTR architecture under the same trainer (the Table 8 baseline): it learns one
+    pair, and its checkpoint is a ``loftr:PATH`` matcher with the same weights."""
+    from sgformer_hloc import matchers
+    from sgformer_hloc.train.loftr_baseline import TrainableLoFTR, build_loftr
+
+    assert 2.4e6 < sum(p.numel() for p in build_loftr({"preset": "tiny"}).parameters()) < 2.8e6
+    cfg = _cfg(image_dir, tmp_path / "loftr", **{
+        "model": {"arch": "kornia_loftr", "preset": "tiny", "match_coarse": {"train_pad_num_gt_min": 50}},
+        "data": {"train": [{"type": "homography", "images": [str(image_dir / "tex0.png")], "size": 128,
+                            "fixed_seed": 0, "illumination": {"p": 0.0},
+                            "viewpoint": {"rotation_deg": 10, "perspective": 0.05}}],
+                 "n_samples_per_subset": 30},
+        "train": {"max_steps": 30}})
+    res = train(cfg)
+    losses = [r["loss"] for r in res.history]
+    assert losses[0] / min(losses[-5:]) >= 2.0, losses
+    payload = torch.load(res.final_checkpoint, weights_only=True)
+    assert payload["conf"]["arch"] == "kornia_loftr"
+    m = matchers.load(f"loftr:{res.final_checkpoint}")
+    net = build_loftr({"preset": "tiny"}, str(res.final_checkpoint))
+    assert isinstance(net, TrainableLoFTR)
+    for (k, a), b in zip(m.net.state_dict().items(), net.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(ValueError, match="model.arch"):
+        train(_cfg(image_dir, tmp_path / "bad", **{"model": {"arch": "superglue"}}))

@@ -123,14 +123,26 @@ def resolve_recipe(name: str | Path) -> Path:
     raise FileNotFoundError(f"No recipe {name} (nor {shipped})")
 
 
+def recipe_layers(recipe: str | Path | Mapping[str, Any], _seen: tuple[Path, ...] = ()) -> list[dict[str, Any]]:
+    """A recipe and, first, the recipes it builds on (``base: OTHER_RECIPE``): merged in this order
+    over the defaults, later ones win; lists such as ``data.train`` are replaced, not merged."""
+    if not isinstance(recipe, Mapping):
+        path = resolve_recipe(recipe).resolve()
+        if path in _seen:
+            raise ValueError(f"Recipe base cycle: {' -> '.join(map(str, _seen + (path,)))}")
+        recipe, _seen = yaml.safe_load(path.read_text()) or {}, _seen + (path,)
+    recipe = dict(recipe)
+    base = recipe.pop("base", None)
+    return ([] if base is None else recipe_layers(base, _seen)) + [recipe]
+
+
 def load_config(recipe: str | Path | Mapping[str, Any] | None = None,
                 overrides: Sequence[str] | Mapping[str, Any] = ()) -> dict[str, Any]:
     """DEFAULTS <- recipe (YAML path, shipped name or dict) <- overrides."""
     cfg = copy.deepcopy(DEFAULTS)
     if recipe is not None:
-        if not isinstance(recipe, Mapping):
-            recipe = yaml.safe_load(resolve_recipe(recipe).read_text()) or {}
-        cfg = deep_merge(cfg, recipe)
+        for layer in recipe_layers(recipe):
+            cfg = deep_merge(cfg, layer)
     if isinstance(overrides, Mapping):
         return deep_merge(cfg, overrides)
     plain = []

@@ -151,10 +151,18 @@ def lr_factor(step: int, o: Mapping[str, Any], warmup: int, steps_per_epoch: int
 
 
 def default_model_factory(model_cfg: Mapping[str, Any], init_weights: str | None) -> nn.Module:
-    """``build_model(preset, **overrides)`` or, with ``init_weights``, from that checkpoint."""
+    """``build_model(preset, **overrides)`` or, with ``init_weights``, from that checkpoint;
+    ``model.arch: kornia_loftr`` builds the LoFTR baseline instead (:mod:`.loftr_baseline`)."""
     from ..model import build_model
 
+    if model_cfg.get("arch", "sgformer") != "sgformer":
+        from .loftr_baseline import ARCH, build_loftr
+
+        if model_cfg["arch"] != ARCH:
+            raise ValueError(f"Unknown model.arch {model_cfg['arch']!r}: 'sgformer' or {ARCH!r}")
+        return build_loftr(model_cfg, init_weights)
     conf = dict(model_cfg)
+    conf.pop("arch", None)
     preset = conf.pop("preset", None)
     if init_weights:
         return build_model(preset=preset, weights=init_weights, **conf)
