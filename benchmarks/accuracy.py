@@ -1,15 +1,18 @@
-"""Accuracy of the shipped weights against OpenCV SIFT (and the LoFTR baseline, when given), in
-one run on the same pairs.
+"""Accuracy of the shipped weights against OpenCV SIFT and the shipped LoFTR baseline, in one run
+on the same pairs.
 
-1. Held-out HPatches-format sequences generated from images that the demo weights never saw
-   (scikit-image's bundled photographs when scikit-image is installed -- `pip install
-   scikit-image`, BSD licence --, else procedural textures): MMA@1/3/5, homography accuracy,
-   match counts, through `pipelines/hpatches.py`.
+1. Held-out HPatches-format sequences generated from photographs that no shipped weights saw in
+   training, two sets:
+   - ``photos``: the real photographs of ../shared/data/aachen_subset and ../shared/data/maupertuis
+     (1024-1919 px: like HPatches, the 640x480 views are sampled near the photos' own resolution);
+   - ``skimage``: scikit-image's bundled photographs (`pip install scikit-image`, BSD; 191-1000 px,
+     so the 640x480 views are blurry up-samplings, up to 6.7x -- a harder, less HPatches-like set).
+   MMA@1/3/5, homography accuracy, match counts, through `pipelines/hpatches.py`.
 2. Real pairs from ../shared/data when present: the MegaDepth sample pair (pose error, through
    `pipelines/megadepth.py`) and adjacent views of Middlebury's templeSparseRing (pose AUC with
    the metrics module's LoFTR protocol).
 
-The match threshold is fixed in the conf (0.2, the default) before evaluating.
+The match thresholds are fixed in the confs before evaluating (0.2 for both networks, the default).
 
     python benchmarks/accuracy.py --outputs outputs/accuracy [--methods sgformer,sift,loftr:PATH]
 """
@@ -34,19 +37,28 @@ from sgformer_hloc.images import read_image  # noqa: E402
 logger = logging.getLogger("benchmarks.accuracy")
 SHARED = REPO.parent / "shared" / "data"
 # scikit-image photographs used as held-out scenes (natural images with texture; not in training)
+LOFTR_BASELINE = REPO / "sgformer_hloc" / "weights" / "loftr_tiny.pt"
+DEFAULT_METHODS = ["sgformer", "sift"] + ([f"loftr:{LOFTR_BASELINE.relative_to(REPO)}"] if LOFTR_BASELINE.is_file() else [])
 SKIMAGE_SCENES = ("astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "grass.png",
                   "gravel.png", "rocket.jpg", "hubble_deep_field.jpg", "motorcycle_left.png", "page.png",
                   "coins.png")
 
 
-def held_out_textures() -> tuple[list[np.ndarray] | None, str]:
-    """scikit-image's bundled photographs (files in skimage/data, no download) as RGB arrays."""
+def held_out_textures(name: str) -> tuple[list[np.ndarray] | None, str]:
+    """The textures of held-out set ``name`` ("photos" or "skimage") and a description; None when
+    its source is missing."""
+    if name == "photos":
+        folders = [SHARED / "aachen_subset" / "images_upright", SHARED / "maupertuis" / "images"]
+        if not all(f.is_dir() for f in folders):
+            return None, "aachen_subset / maupertuis photographs (not found)"
+        textures = [t for f in folders for t in synthetic.load_textures(f, max_size=2048)]
+        return textures, f"{len(textures)} real photographs of aachen_subset and maupertuis"
     try:
         import skimage
     except ImportError:
-        return None, "procedural textures (scikit-image not installed)"
+        return None, "scikit-image photographs (scikit-image not installed)"
     folder = Path(skimage.__file__).parent / "data"
-    textures = [read_image(folder / name, grayscale=False) for name in SKIMAGE_SCENES if (folder / name).is_file()]
+    textures = [read_image(folder / n, grayscale=False) for n in SKIMAGE_SCENES if (folder / n).is_file()]
     return textures or None, f"scikit-image photographs ({', '.join(SKIMAGE_SCENES)})"
 
 
@@ -91,22 +103,28 @@ def temple_pose_auc(folder: Path, specs: list[str], views: int = 11) -> dict[str
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--outputs", type=Path, default=REPO / "outputs" / "accuracy")
-    parser.add_argument("--methods", default="sgformer,sift",
-                        help="matcher specs (default: sgformer = the shipped demo weights, and sift)")
+    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                        help="matcher specs (default: sgformer = the shipped demo weights, sift, and the "
+                             "shipped LoFTR baseline when present: %(default)s)")
+    parser.add_argument("--sets", default="photos,skimage", help="held-out texture sets (default: %(default)s)")
     parser.add_argument("--sequences", type=int, default=6, help="held-out i_ and v_ sequences each (default: 6)")
     parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     specs = args.methods.split(",")
 
-    textures, source = held_out_textures()
-    data = args.outputs / "hpatches_heldout"
-    if not data.exists():
-        synthetic.write_hpatches_dataset(data, args.sequences, args.sequences, tuple(args.size), seed=2024,
-                                         textures=textures)
-    res = hpatches.main(data, args.outputs / "hpatches", specs, short_side=480)
-    print(f"\n## Held-out HPatches-format pairs ({source}, {args.size[0]}x{args.size[1]})\n")
-    print(res["table"])
+    for name in args.sets.split(","):
+        textures, source = held_out_textures(name)
+        if textures is None:
+            logger.warning("Skipping the %s set: %s", name, source)
+            continue
+        data = args.outputs / f"hpatches_{name}"
+        if not data.exists():
+            synthetic.write_hpatches_dataset(data, args.sequences, args.sequences, tuple(args.size), seed=2024,
+                                             textures=textures)
+        res = hpatches.main(data, args.outputs / f"hpatches_{name}_results", specs, short_side=480)
+        print(f"\n## Held-out HPatches-format pairs, {name}: {source}, {args.size[0]}x{args.size[1]}\n")
+        print(res["table"])
 
     mega = SHARED / "megadepth_sample"
     if (mega / "sample.npz").is_file():
