@@ -25,6 +25,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # `pipelines` from the checkout
 
@@ -40,6 +42,7 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "norope": ("TSA without RoPE", ["model.tsa_rope=false"]),
     "loftr": ("LoFTR (kornia architecture, retrained)", ["model.arch=kornia_loftr"]),
 }
+PAPER_LABELS = {"full": "SGFormer (full)", "linear": "TSA -> LoFTR linear attention", "norope": "TSA without RoPE"}
 # the paper's Table 8 (MegaDepth, full-size models): AUC@5/10/20, Acc
 PAPER_ROWS = {"linear": (37.9, 53.9, 66.7, 85.1), "norope": (38.3, 53.7, 66.5, 85.4),
               "full": (39.2, 55.5, 67.9, 86.1)}
@@ -67,6 +70,11 @@ def last_row(path: Path) -> dict[str, str]:
     if not rows:
         raise ValueError(f"{path} is empty")
     return rows[-1]
+
+
+def median_sec_per_step(path: Path) -> float:
+    with open(path, newline="") as f:
+        return float(np.median([float(r["sec_per_step"]) for r in csv.DictReader(f)]))
 
 
 def spec_of(name: str, run: Path) -> str:
@@ -108,21 +116,21 @@ def main() -> None:
     print("\n## Table 8 at small scale (same recipe, budget and seed)\n")
     print(f"Recipe `{RECIPE}`, {args.steps} steps, seed {args.seed}; pose on {res['stats']['evaluated_pairs']} generated "
           "MegaDepth-format pairs (640x480); MMA on the trainer's validation homographies.\n")
-    print("| Row | params | s/step | AUC@5 | AUC@10 | AUC@20 | Acc | MMA@1 | MMA@3 | MMA@5 |")
+    print("| Row | params | median s/step | AUC@5 | AUC@10 | AUC@20 | Acc | MMA@1 | MMA@3 | MMA@5 |")
     print("|:---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for n in names:
         run = args.runs / n
-        val, log = last_row(run / "val.csv"), last_row(run / "log.csv")
+        val, sec = last_row(run / "val.csv"), median_sec_per_step(run / "log.csv")
         r = by_spec[specs[n]]
         params = num_parameters(run / "final.pt")
-        print(f"| {VARIANTS[n][0]} | {params / 1e6:.2f} M | {float(log['sec_per_step']):.2f} | "
+        print(f"| {VARIANTS[n][0]} | {params / 1e6:.2f} M | {sec:.2f} | "
               f"{r['auc']['5']:.1f} | {r['auc']['10']:.1f} | {r['auc']['20']:.1f} | "
               f"{100 * r['acc']:.1f} | {float(val['mma@1']):.2f} | {float(val['mma@3']):.2f} | {float(val['mma@5']):.2f} |")
     r = by_spec["sift"]
     print(f"| OpenCV SIFT (reference) | - | - | {r['auc']['5']:.1f} | {r['auc']['10']:.1f} | "
           f"{r['auc']['20']:.1f} | {100 * r['acc']:.1f} | - | - | - |")
     for n, (a5, a10, a20, acc) in PAPER_ROWS.items():
-        print(f"| {VARIANTS[n][0]} (paper, MegaDepth) | - | - | {a5} | {a10} | {a20} | {acc} | - | - | - |")
+        print(f"| {PAPER_LABELS[n]} (paper, MegaDepth, full size) | - | - | {a5} | {a10} | {a20} | {acc} | - | - | - |")
 
 
 def num_parameters(path: Path) -> int:
