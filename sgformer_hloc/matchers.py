@@ -183,10 +183,11 @@ class SGFormerMatcher(_TorchMatcher):
         return {k: np.asarray(out[k], np.float32) for k in ("keypoints0", "keypoints1", "scores")}
 
 
-def _deep_update(base: dict, update: dict) -> dict:
+def deep_update(base: dict, update: dict) -> dict:
+    """Merge nested ``update`` into ``base`` in place (dicts merged, anything else replaced); returns ``base``."""
     for k, v in update.items():
         if isinstance(v, dict) and isinstance(base.get(k), dict):
-            _deep_update(base[k], v)
+            deep_update(base[k], v)
         else:
             base[k] = v
     return base
@@ -221,7 +222,7 @@ class LoFTRMatcher(_TorchMatcher):
             for source in (payload, payload.get("conf") if isinstance(payload.get("conf"), dict) else {}):
                 key = next((k for k in ("config", "kornia_config", "loftr_config") if isinstance(source.get(k), dict)), None)
                 if key:
-                    _deep_update(config, copy.deepcopy(source[key]))
+                    deep_update(config, copy.deepcopy(source[key]))
                     break
             for key in ("state_dict", "model"):
                 if isinstance(payload.get(key), dict):

@@ -22,6 +22,8 @@ import torch
 from kornia.feature import LoFTR
 from kornia.feature.loftr.loftr import default_cfg
 
+from ..matchers import deep_update
+
 ARCH = "kornia_loftr"
 
 # About the parameter count of SGFormer `tiny` (2.62 M): LoFTR's ResNet-FPN at half width
@@ -38,18 +40,12 @@ LOFTR_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _merge(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
-    for k, v in update.items():
-        base[k] = _merge(base.get(k, {}), v) if isinstance(v, Mapping) and isinstance(base.get(k), dict) else v
-    return base
-
-
 def loftr_config(preset: str = "tiny", **overrides: Any) -> dict[str, Any]:
     """kornia's LoFTR config for ``preset`` with nested ``overrides`` merged in."""
     if preset not in LOFTR_PRESETS:
         raise ValueError(f"Unknown LoFTR preset {preset!r}; choose from {sorted(LOFTR_PRESETS)}")
-    cfg = _merge(copy.deepcopy(default_cfg), copy.deepcopy(LOFTR_PRESETS[preset]))
-    return _merge(cfg, copy.deepcopy(overrides))
+    cfg = deep_update(copy.deepcopy(default_cfg), copy.deepcopy(LOFTR_PRESETS[preset]))
+    return deep_update(cfg, copy.deepcopy(overrides))
 
 
 class TrainableLoFTR(LoFTR):
