@@ -3,8 +3,9 @@
 1. AMP against fp32: the shipped weights match the same generated pairs in fp32 and under autocast
    (bf16 where supported, else fp16); agreement = the fraction of fp32 matches (same coarse cell of
    image 0) that AMP also returns with its image-1 point within 1 px, and the median point shift.
-2. One ``outdoor`` training step at 832x832 (the paper's MegaDepth size), batch ``--batch``:
-   supervision + forward + loss + backward + AdamW under AMP; peak memory and median seconds/step.
+2. The trainer's own ``outdoor`` training step at 832x832 (the paper's MegaDepth size), batch
+   ``--batch``: supervision + forward + loss + backward + AdamW under the trainer's AMP setting
+   (bf16/fp16 on CUDA, off on CPU); peak memory and median seconds/step.
 3. Inference pairs/s at 1024x768 for ``outdoor`` and ``tiny`` (fp32 and AMP) beside kornia's LoFTR
    architecture (random weights: speed does not depend on them), same process, same pair.
 
@@ -27,9 +28,8 @@ import torch
 
 import sgformer_hloc
 from sgformer_hloc import synthetic
-from sgformer_hloc.train import losses, supervision
-from sgformer_hloc.train.data.common import collate_pairs
 from sgformer_hloc.train.data.homography import HomographyPairs
+from sgformer_hloc.train.trainer import Trainer
 
 
 def amp_dtype(device: torch.device) -> torch.dtype:
@@ -71,42 +71,31 @@ def amp_agreement(model: torch.nn.Module, dataset: HomographyPairs, device: torc
             "matches_fp32_amp": counts}
 
 
-def train_step_check(device: torch.device, size: int, batch: int, steps: int, folder: Path) -> dict:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        model = sgformer_hloc.build_model(preset="outdoor").to(device).train()
-    data_set = HomographyPairs(folder, size=size)
-    loss_fn = losses.SGFormerLoss({})
-    opt = torch.optim.AdamW(model.parameters(), lr=4e-4 * batch / 4, weight_decay=0.1)
-    dtype = amp_dtype(device)
-    scaler = torch.amp.GradScaler(device.type, enabled=device.type == "cuda" and dtype == torch.float16)
+def train_step_check(device: torch.device, size: int, batch: int, steps: int, folder: Path, out: Path) -> dict:
+    """Time the trainer's own step (:meth:`Trainer.train_step`: supervision, AMP forward, loss,
+    backward, clipping, AdamW) for the ``outdoor`` preset on homography pairs of side ``size``."""
+    cfg = {"output_dir": str(out), "device": device.type, "model": {"preset": "outdoor"},
+           "data": {"train": [{"type": "homography", "images": str(folder), "size": size}], "batch_size": batch,
+                    "n_samples_per_subset": (steps + 1) * batch},
+           "optim": {"warmup_steps": 0}, "train": {"max_steps": steps + 1, "progress": False, "resume": None}}
+    trainer = Trainer(cfg)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    times = []
-    for step in range(steps + 1):  # the first step warms up (allocator, kernels) and is not timed
-        data = {k: (v.to(device) if torch.is_tensor(v) else v)
-                for k, v in collate_pairs([data_set.get(step * batch + b, seed=step * batch + b)
-                                           for b in range(batch)]).items()}
-        sync(device)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            supervision.compute_supervision_coarse(data, model.conf)
-        with torch.autocast(device.type, dtype=dtype):
-            model(data)
-        supervision.compute_supervision_fine(data, model.conf)
-        loss = loss_fn(data)["loss"]
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 0.5)
-        scaler.step(opt)
-        scaler.update()
-        sync(device)
-        if step:
-            times.append(time.perf_counter() - t0)
+    times, stats = [], {}
+    try:
+        for step, batch_data in zip(range(steps + 1), trainer.loader):
+            sync(device)
+            t0 = time.perf_counter()
+            stats = trainer.train_step(batch_data)
+            sync(device)
+            if step:  # the first step warms up (allocator, kernels) and is not timed
+                times.append(time.perf_counter() - t0)
+    finally:
+        trainer.close()
     peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else None
-    return {"size": size, "batch": batch, "amp": str(dtype).replace("torch.", ""), "steps": steps,
-            "sec_per_step": statistics.median(times), "peak_memory_gib": peak, "loss": float(loss.detach())}
+    amp = str(trainer.amp_dtype).replace("torch.", "") if trainer.amp_dtype else "off"
+    return {"size": size, "batch": batch, "amp": amp, "steps": len(times),
+            "sec_per_step": statistics.median(times), "peak_memory_gib": peak, "loss": stats.get("loss")}
 
 
 def inference_speed(device: torch.device, width: int, height: int, runs: int) -> dict:
@@ -163,7 +152,8 @@ def main() -> None:
         model = sgformer_hloc.build_model(weights=args.weights).to(device)
         report["amp_agreement"] = amp_agreement(model, HomographyPairs(folder, size=512), device, args.pairs)
         print("AMP vs fp32:", json.dumps(report["amp_agreement"]), flush=True)
-        report["train_step"] = train_step_check(device, args.train_size, args.batch, args.steps, folder)
+        report["train_step"] = train_step_check(device, args.train_size, args.batch, args.steps, folder,
+                                                Path(tmp) / "run")
         print("outdoor training step:", json.dumps(report["train_step"]), flush=True)
     report["inference"] = inference_speed(device, *args.infer_size, args.runs)
     print("inference pairs/s:", json.dumps(report["inference"], indent=1), flush=True)
