@@ -36,9 +36,9 @@ from sgformer_hloc.images import read_image  # noqa: E402
 
 logger = logging.getLogger("benchmarks.accuracy")
 SHARED = REPO.parent / "shared" / "data"
-# scikit-image photographs used as held-out scenes (natural images with texture; not in training)
 LOFTR_BASELINE = REPO / "sgformer_hloc" / "weights" / "loftr_tiny.pt"
 DEFAULT_METHODS = ["sgformer", "sift"] + ([f"loftr:{LOFTR_BASELINE.relative_to(REPO)}"] if LOFTR_BASELINE.is_file() else [])
+# scikit-image photographs used as held-out scenes (natural images with texture; not in training)
 SKIMAGE_SCENES = ("astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "grass.png",
                   "gravel.png", "rocket.jpg", "hubble_deep_field.jpg", "motorcycle_left.png", "page.png",
                   "coins.png")
