@@ -90,9 +90,8 @@ def parse_methods(text: str | Sequence[str]) -> list[Method]:
             continue
         seen.add(spec)
         name, preset, weights = matchers.parse_spec(spec)
-        if name not in ("sgformer", "sift", "loftr"):
-            raise matchers.MatcherError(
-                f"Unknown matcher {spec!r}: expected sgformer[:WEIGHTS], sgformer@PRESET, sift, loftr:WEIGHTS")
+        if name not in matchers.NAMES:
+            raise matchers.MatcherError(f"Unknown matcher {spec!r}: expected {matchers.SPEC_HELP}")
         if name == "sgformer" and preset is not None and preset not in matchers.SGFORMER_PRESETS:
             raise matchers.MatcherError(f"Unknown SGFormer preset {preset!r} (choose from {matchers.SGFORMER_PRESETS})")
         if name == "sgformer" and weights is None and preset is None:
@@ -101,15 +100,23 @@ def parse_methods(text: str | Sequence[str]) -> list[Method]:
             weights = str(matchers.DEMO_WEIGHTS)
         if name == "loftr" and not weights:
             raise matchers.MatcherError("'loftr' needs a weights file: use 'loftr:PATH'")
-        if name == "sift" and (weights or preset):
-            raise matchers.MatcherError(f"'sift' takes no weights or preset: {spec!r}")
+        if name in ("sift",) + matchers.BASELINES and (weights or preset):
+            raise matchers.MatcherError(f"{name!r} takes no weights or preset: {spec!r}")
+        sha = None
+        if name in matchers.BASELINES:
+            from sgformer_hloc import baselines
+
+            try:
+                sha = baselines.weights_sha256(name)  # the wheel's weights: part of the cache identity
+            except baselines.BaselineUnavailable as err:
+                raise matchers.MatcherError(str(err)) from None
         path = None
         if weights:
             path = Path(weights).expanduser().resolve()
             if not path.is_file():
                 raise matchers.MatcherError(f"{spec}: weights file not found: {path}")
         methods.append(Method(spec, name, preset, str(path) if path else None,
-                              matchers.file_sha256(path) if path else None))
+                              matchers.file_sha256(path) if path else sha))
     return methods
 
 

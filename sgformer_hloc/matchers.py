@@ -22,6 +22,8 @@ coordinates). Specs (``NAME[@PRESET][:WEIGHTS]``):
   a LoFTR Lightning checkpoint, a plain state dict or ``{"state_dict"|"model": ..., "config": kornia
   config}``). Never downloads. Following kornia's documented convention, its keypoints are in the
   frame whose pixel centres are at +0.5, so 0.5 is subtracted (hloc's own LoFTR wrapper does not).
+- ``disk_lg``, ``aliked_lg``, ``xfeat``, ``xfeat_lg``: the pretrained sparse baselines of
+  :mod:`sgformer_hloc.baselines` (optional wheels; without them the spec fails with the install line).
 
 Every matcher has ``.name``, ``.spec``, ``.weights_sha256`` (None when there are no weights),
 ``.resize_max`` (longest side given to the network/detector; None = original size) and
@@ -44,6 +46,9 @@ logger = logging.getLogger(__name__)
 
 DEMO_WEIGHTS = Path(__file__).resolve().parent / "weights" / "demo.pt"
 SGFORMER_PRESETS = ("tiny", "outdoor")
+BASELINES = ("disk_lg", "aliked_lg", "xfeat", "xfeat_lg")  # sgformer_hloc.baselines (optional wheels)
+NAMES = ("sgformer", "sift", "loftr") + BASELINES
+SPEC_HELP = "sgformer[:WEIGHTS], sgformer@PRESET, sift, loftr:WEIGHTS, " + ", ".join(BASELINES)
 
 
 class MatcherError(RuntimeError):
@@ -271,11 +276,11 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
 
     Args:
         spec: ``sgformer``, ``sgformer:PATH``, ``sgformer@tiny``, ``sgformer@outdoor``, ``sift``,
-            ``loftr:PATH``.
+            ``loftr:PATH``, ``disk_lg``, ``aliked_lg``, ``xfeat``, ``xfeat_lg``.
         resize_max: longest image side given to the model (None = original size; never upscales).
         match_threshold: model-specific threshold (coarse confidence for sgformer / loftr, ratio for sift).
         device: torch device for the learned matchers (default: CUDA if available).
-        kwargs: matcher-specific options (``max_keypoints`` for sift).
+        kwargs: matcher-specific options (``max_keypoints`` for sift and the sparse baselines).
 
     Returns:
         a :class:`Matcher`.
@@ -293,8 +298,17 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
         if preset:
             raise MatcherError(f"'loftr' takes no preset: {spec!r}")
         return LoFTRMatcher(spec, weights, resize_max, match_threshold, device)
-    raise MatcherError(f"Unknown matcher {spec!r}: expected sgformer[:WEIGHTS], sgformer@PRESET, sift, loftr:WEIGHTS")
+    if name in BASELINES:
+        if weights or preset:
+            raise MatcherError(f"{name!r} uses the weights shipped in its wheel; it takes no weights or preset: {spec!r}")
+        from . import baselines
+
+        try:
+            return baselines.load(spec, name, resize_max, match_threshold, device, **kwargs)
+        except baselines.BaselineUnavailable as err:
+            raise MatcherError(str(err)) from None
+    raise MatcherError(f"Unknown matcher {spec!r}: expected {SPEC_HELP}")
 
 
-__all__ = ["Matcher", "MatcherError", "SIFTMatcher", "SGFormerMatcher", "LoFTRMatcher", "load", "parse_spec",
+__all__ = ["Matcher", "MatcherError", "BASELINES", "NAMES", "SIFTMatcher", "SGFormerMatcher", "LoFTRMatcher", "load", "parse_spec",
            "file_sha256", "DEMO_WEIGHTS"]

@@ -1,8 +1,33 @@
-"""Shared test fixtures."""
+"""Shared test fixtures.
+
+``SGFORMER_TEST_HIDE=mod1,mod2`` makes those top-level modules unimportable for the whole run (a
+meta-path finder installed before any test module is imported), so that the suite can be run as if
+optional packages (torchvision, the baseline wheels) were not installed.
+"""
 
 import importlib
+import importlib.abc
+import os
+import sys
 
 import pytest
+
+
+class _Hide(importlib.abc.MetaPathFinder):
+    def __init__(self, names):
+        self.names = set(names)
+
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname.split(".")[0] in self.names:
+            raise ModuleNotFoundError(f"No module named {fullname!r} (hidden by SGFORMER_TEST_HIDE)", name=fullname)
+        return None
+
+
+_HIDDEN = [m.strip() for m in os.environ.get("SGFORMER_TEST_HIDE", "").split(",") if m.strip()]
+if _HIDDEN:
+    for _m in [m for m in sys.modules if m.split(".")[0] in _HIDDEN]:
+        del sys.modules[_m]
+    sys.meta_path.insert(0, _Hide(_HIDDEN))
 
 
 def load_job(name: str):
