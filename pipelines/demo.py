@@ -223,6 +223,9 @@ def cli(argv: list[str] | None = None) -> dict:
                         help="SGFormer checkpoint (default: 'demo' = sgformer_hloc/weights/demo.pt)")
     parser.add_argument("--preset", choices=["tiny", "outdoor"], default=None,
                         help="random weights of this preset when --weights is not given")
+    parser.add_argument("--baselines", action="store_true",
+                        help="also run the installed pretrained baselines (disk_lg, aliked_lg, xfeat, xfeat_lg; "
+                             "optional wheels, README 'Baselines') on the same world: one more column each")
     parser.add_argument("--matchers", default="sgformer,sift",
                         help="comma-separated, compared on the same world (default: sgformer,sift)")
     parser.add_argument("--num-db", type=int, default=30, help="db views (default: 30)")
@@ -250,8 +253,15 @@ def cli(argv: list[str] | None = None) -> dict:
 
     def run() -> dict:
         weights = args.weights if args.weights is not None else (None if args.preset else "demo")
-        return main(args.outputs, weights, args.preset,
-                    tuple(m.strip() for m in args.matchers.split(",") if m.strip()),
+        names = tuple(m.strip() for m in args.matchers.split(",") if m.strip())
+        if args.baselines:
+            from sgformer_hloc import baselines
+
+            missing = [b for b in baselines.NAMES if not baselines.available(b)]
+            if missing:
+                logger.warning("--baselines: %s not installed (%s)", ", ".join(missing), baselines.INSTALL_HINT)
+            names += tuple(b for b in baselines.NAMES if b not in names and b not in missing)
+        return main(args.outputs, weights, args.preset, names,
                     args.num_db, args.num_day, args.num_night, parse_size(args.image_size),
                     args.db_arc, args.num_covis, args.num_loc, args.retrieval, args.seed,
                     args.thresholds, args.fill_failed, args.overwrite)

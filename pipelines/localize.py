@@ -76,7 +76,7 @@ THRESHOLD_SETS = {
     "aachen": ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0)),
     "paper": ((0.25, 2.0), (0.5, 5.0), (1.0, 10.0)),
 }
-MATCHER_NAMES = ("sgformer", "sift")
+MATCHER_NAMES = ("sgformer", "sift") + matchers.BASELINES
 
 
 class LocalizationError(DatasetError):
@@ -124,6 +124,23 @@ class SiftHook:
 
     def __call__(self, data: dict) -> dict:
         out = self.sift.match(_tensor_to_uint8(data["image0"]), _tensor_to_uint8(data["image1"]))
+        return {k: torch.from_numpy(np.asarray(v)) for k, v in out.items()}
+
+
+class SparseHook:
+    """A pretrained sparse baseline (:mod:`sgformer_hloc.baselines`: ``disk_lg``, ``aliked_lg``,
+    ``xfeat``, ``xfeat_lg``) with the dense-matcher interface, as :class:`SiftHook`: each image is
+    detected once (the matcher caches detections by content) and its keypoints are the detector's,
+    so the files hold what hloc's ``extract_features`` + ``match_features`` would write."""
+
+    def __init__(self, name: str, device: str | None = None):
+        self.matcher = matchers.load(name, resize_max=None, device=device)  # images arrive resized by the conf
+        self.provenance = {"matcher": name, "weights_sha256": self.matcher.weights_sha256,
+                           "match_threshold": self.matcher.match_threshold,
+                           "max_keypoints": self.matcher.max_keypoints, "format": 1}
+
+    def __call__(self, data: dict) -> dict:
+        out = self.matcher.match(_tensor_to_uint8(data["image0"]), _tensor_to_uint8(data["image1"]))
         return {k: torch.from_numpy(np.asarray(v)) for k, v in out.items()}
 
 
@@ -176,8 +193,9 @@ def matching_setup(matcher: str = "sgformer", conf_name: str = "sgformer_aachen"
                    match_threshold: float | None = None, rotation_tta: bool = False,
                    device: str | None = None, resize_max: int | None = None) -> MatchingSetup:
     """Dense conf + hook for ``matcher`` = ``sgformer`` (the network; ``weights`` "demo", a path,
-    or None with ``preset`` for random weights) or ``sift`` (OpenCV SIFT through the same dense
-    aggregation, exact keypoints: 0.5 px cells, no sub-bins). ``resize_max`` overrides the conf's
+    or None with ``preset`` for random weights), ``sift`` (OpenCV SIFT through the same dense
+    aggregation, exact keypoints: 0.5 px cells, no sub-bins) or a pretrained sparse baseline
+    (``disk_lg``, ``aliked_lg``, ``xfeat``, ``xfeat_lg``; same rule as SIFT). ``resize_max`` overrides the conf's
     longest image side (1024)."""
     if matcher not in MATCHER_NAMES:
         raise LocalizationError(f"--matcher must be one of {MATCHER_NAMES}, not {matcher!r}")
@@ -191,6 +209,17 @@ def matching_setup(matcher: str = "sgformer", conf_name: str = "sgformer_aachen"
         conf["max_error"], conf["cell_size"] = 0.5, 0.5
         conf["model"] = {**conf["model"], "name": "sift", "weights": None}
         return MatchingSetup("sift", "sift", conf, SiftHook(), {"matcher": "sift-opencv"})
+    if matcher in matchers.BASELINES:
+        try:
+            hook = SparseHook(matcher, device)
+        except matchers.MatcherError as err:
+            raise LocalizationError(str(err)) from None
+        conf["output"] = conf["output"].replace("sgformer", matcher)
+        conf["max_error"], conf["cell_size"] = 0.5, 0.5  # detector keypoints, kept as detected
+        conf["preprocessing"]["grayscale"] = matcher.startswith("xfeat")  # DISK / ALIKED look at colour
+        conf["preprocessing"]["dfactor"] = 8
+        conf["model"] = {**conf["model"], "name": matcher, "weights": None}
+        return MatchingSetup(matcher, matcher, conf, hook, dict(hook.provenance))
     if weights in (None, "") and preset is None:
         weights = "demo"
     if weights == "demo":
@@ -880,8 +909,9 @@ def run_cli(job: str, fn: Callable[[], Any]) -> Any:
 def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "sgformer_aachen") -> None:
     g = parser.add_argument_group("matcher")
     g.add_argument("--matcher", choices=MATCHER_NAMES, default="sgformer",
-                   help="sgformer (dense SGFormer, default) or sift (OpenCV SIFT + mutual ratio test "
-                        "through the same aggregation; the classical baseline)")
+                   help="sgformer (dense SGFormer, default), sift (OpenCV SIFT + mutual ratio test "
+                        "through the same aggregation; the classical baseline), or a pretrained sparse "
+                        "baseline: disk_lg, aliked_lg, xfeat, xfeat_lg (optional wheels, README 'Baselines')")
     g.add_argument("--weights", default=None,
                    help="SGFormer checkpoint: 'demo' (the shipped sgformer_hloc/weights/demo.pt, "
                         "default) or a path")

@@ -2,7 +2,7 @@
 
 ::
 
-    python -m pipelines.reconstruct --images DIR --outputs OUT [--matcher sgformer|sift]
+    python -m pipelines.reconstruct --images DIR --outputs OUT [--matcher sgformer|sift|aliked_lg|...]
         [--pairs auto|exhaustive|sequential|retrieval] [--reference MODEL_OR_PAR.txt]
 
 Steps:
@@ -481,7 +481,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
     if matcher == "sift":
         label, setup = "pycolmap-sift", None
     else:
-        setup = setup or L.matching_setup("sgformer", conf_name, weights, preset,
+        setup = setup or L.matching_setup(matcher, conf_name, weights, preset,
                                           rotation_tta=rotation_tta, resize_max=resize_max)
         label = setup.label
     pair_list, strategy = make_pairs(names, pairs, image_dir, sfm_dir, num_matched, overlap, loop,
@@ -567,8 +567,10 @@ def cli(argv: list[str] | None = None) -> dict:
                         help="text file of image names to use (default: every image in --images)")
     g = parser.add_argument_group("matcher")
     g.add_argument("--matcher", choices=L.MATCHER_NAMES, default="sgformer",
-                   help="sgformer (dense, default) or sift (pycolmap SIFT extraction + matching: the "
-                        "classical baseline, same pairs)")
+                   help="sgformer (dense, default), sift (pycolmap SIFT extraction + matching: the "
+                        "classical baseline, same pairs), or a pretrained sparse baseline: disk_lg, "
+                        "aliked_lg, xfeat, xfeat_lg (optional wheels, README 'Baselines'; their detections "
+                        "go through the same database import as sgformer)")
     g.add_argument("--weights", default=None,
                    help="SGFormer checkpoint: 'demo' (sgformer_hloc/weights/demo.pt, default) or a path")
     g.add_argument("--preset", choices=["tiny", "outdoor"], default=None,

@@ -194,3 +194,21 @@ def test_maupertuis_sgformer(tmp_path):
     # widest-apart views do not register (their matches to the others are mostly wrong, README)
     assert s["num_reg_images"] >= 2 and s["num_points3D"] > 1000
     assert s["camera_errors"]["rotation_error_deg"]["median"] < 3.0
+
+
+@pytest.mark.parametrize("name,max_rot", [("xfeat", 6.0), ("disk_lg", 3.0)])  # seen: 4.3 and 1.7 deg
+def test_reconstruct_with_a_sparse_baseline(photos, tmp_path, name, max_rot):
+    """A pretrained sparse baseline through the same dense files, database import and mapping."""
+    from sgformer_hloc import baselines
+
+    if not baselines.available(name):
+        pytest.skip(f"{name} not installed")
+    s = Rc.main(photos["images"], tmp_path / name, matcher=name, reference=photos["reference"], resize_max=320)
+    print(f"{name}: {s['num_reg_images']}/8 registered, {s['num_points3D']} points, "
+          f"rotation error median {s['camera_errors']['rotation_error_deg']['median']:.2f} deg")
+    assert s["matcher"] == name and s["num_reg_images"] >= 6 and s["num_points3D"] > 100
+    assert s["camera_errors"]["rotation_error_deg"]["median"] < max_rot
+    import h5py
+
+    with h5py.File(s["features"], "r") as fd:  # the detector's keypoints, one set per image
+        assert fd[photos["names"][0]]["keypoints"].shape[0] > 100

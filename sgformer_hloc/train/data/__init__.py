@@ -35,7 +35,10 @@ __all__ = ["BalancedSampler", "MixedDataset", "PairDataset", "collate_pairs", "r
 
 _RENDER_DEFAULTS = {"num_scenes": 2, "num_images": 24, "image_size": [320, 240], "seed": 0,
                     "texel_size": 0.05, "pairs_per_bin": 100, "max_texture_size": 512,
-                    "bins": [[0.1, 0.3], [0.3, 0.5], [0.5, 0.7]]}
+                    "bins": [[0.1, 0.3], [0.3, 0.5], [0.5, 0.7]],
+                    # v3's richer scenes: more boxes (occluders), more points of interest (wider
+                    # baselines between clusters), a share of night renders (street lamps)
+                    "num_boxes": 5, "num_clusters": 4, "night_fraction": 0.0}
 
 
 def render_scenes(out_dir: str | Path, textures: str | Path | None = None, **kwargs: Any) -> Path:
@@ -57,9 +60,13 @@ def render_scenes(out_dir: str | Path, textures: str | Path | None = None, **kwa
     rng = np.random.default_rng(o["seed"])
     for s in range(o["num_scenes"]):
         scene = f"r{o['seed']:03d}{s:03d}"
-        world = syn.town_square(int(rng.integers(2**31)), textures=tex, texel_size=o["texel_size"])
-        cams = syn.scattered_cameras(rng, world, o["num_images"], tuple(o["image_size"]), prefix=f"{scene}_")
-        lights = [syn.Lighting.day(rng, 0.6) for _ in cams]
+        world = syn.town_square(int(rng.integers(2**31)), textures=tex, texel_size=o["texel_size"],
+                                num_boxes=o["num_boxes"])
+        cams = syn.scattered_cameras(rng, world, o["num_images"], tuple(o["image_size"]),
+                                     num_clusters=o["num_clusters"], prefix=f"{scene}_")
+        # the default (night_fraction 0) draws exactly what earlier versions drew
+        lights = [syn.Lighting.night(rng, world.lamps) if o["night_fraction"] and rng.random() < o["night_fraction"]
+                  else syn.Lighting.day(rng, 0.6) for _ in cams]
         syn.write_megadepth_scene(out_dir, scene, world, cams, index_dir, lights,
                                   [tuple(b) for b in o["bins"]], o["pairs_per_bin"],
                                   seed=int(rng.integers(2**31)))
