@@ -8,9 +8,12 @@ on the same pairs.
    - ``skimage``: scikit-image's bundled photographs (`pip install scikit-image`, BSD; 191-1000 px,
      so the 640x480 views are blurry up-samplings, up to 6.7x -- a harder, less HPatches-like set).
    MMA@1/3/5, homography accuracy, match counts, through `pipelines/hpatches.py`.
-2. Real pairs from ../shared/data when present: the MegaDepth sample pair (pose error, through
-   `pipelines/megadepth.py`) and adjacent views of Middlebury's templeSparseRing (pose AUC with
-   the metrics module's LoFTR protocol).
+2. Real pose sets from ../shared/data when present: the MegaDepth sample pair (pose error, through
+   `pipelines/megadepth.py`), adjacent views of Middlebury's templeSparseRing and every pair of
+   maupertuis' four drone photos against its COLMAP reference model (pose AUC with the metrics
+   module's LoFTR protocol). Never trained on.
+3. Columns: the shipped SGFormer weights, OpenCV SIFT, the shipped LoFTR baseline, and the
+   pretrained sparse baselines (`disk_lg`, `aliked_lg`, `xfeat`) when their wheels are installed.
 
 The match thresholds are fixed in the confs before evaluating (0.2 for both networks, the default).
 
@@ -31,13 +34,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # `pipelines` from the checkout
 
 from pipelines import hpatches, megadepth  # noqa: E402
-from sgformer_hloc import matchers, metrics, synthetic  # noqa: E402
+from sgformer_hloc import baselines, matchers, metrics, synthetic  # noqa: E402
 from sgformer_hloc.images import read_image  # noqa: E402
 
 logger = logging.getLogger("benchmarks.accuracy")
 SHARED = REPO.parent / "shared" / "data"
 LOFTR_BASELINE = REPO / "sgformer_hloc" / "weights" / "loftr_tiny.pt"
-DEFAULT_METHODS = ["sgformer", "sift"] + ([f"loftr:{LOFTR_BASELINE.relative_to(REPO)}"] if LOFTR_BASELINE.is_file() else [])
+DEFAULT_METHODS = (["sgformer", "sift"] + ([f"loftr:{LOFTR_BASELINE.relative_to(REPO)}"] if LOFTR_BASELINE.is_file() else [])
+                   + [b for b in ("disk_lg", "aliked_lg", "xfeat") if baselines.available(b)])
 # scikit-image photographs used as held-out scenes (natural images with texture; not in training)
 SKIMAGE_SCENES = ("astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "grass.png",
                   "gravel.png", "rocket.jpg", "hubble_deep_field.jpg", "motorcycle_left.png", "page.png",
@@ -77,20 +81,48 @@ def read_temple(folder: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return cams
 
 
-def temple_pose_auc(folder: Path, specs: list[str], views: int = 11) -> dict[str, dict]:
-    """Pose error of adjacent upright views (1-2, ..., 10-11; 12-16 are upside down)."""
-    cams = read_temple(folder)
-    names = sorted(cams)[:views]
+def read_colmap_cameras(folder: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """A COLMAP model (text or binary) -> {image name: (K, T_w2c)} (pinhole part of the camera)."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(folder))
+    cams = {}
+    for image in rec.images.values():
+        T = np.eye(4)
+        T[:3] = image.cam_from_world().matrix()
+        cams[image.name] = (rec.cameras[image.camera_id].calibration_matrix(), T)
+    return cams
+
+
+def real_pose_sets() -> dict[str, tuple[Path, list[tuple[str, str]], dict]]:
+    """The real pose sets present under ../shared/data: name -> (image folder, pairs, cameras)."""
+    sets = {}
+    temple = SHARED / "middlebury_temple"
+    if (temple / "templeSR_par.txt").is_file():
+        names = sorted(read_temple(temple))[:11]  # 1-11 upright; 12-16 are upside down
+        sets["temple"] = (temple, list(zip(names[:-1], names[1:])), read_temple(temple))
+    maup = SHARED / "maupertuis"
+    if (maup / "reconstruction").is_dir():
+        cams = read_colmap_cameras(maup / "reconstruction")
+        names = sorted(cams)
+        sets["maupertuis"] = (maup / "images", [(a, b) for i, a in enumerate(names) for b in names[i + 1:]], cams)
+    return sets
+
+
+def pose_auc(folder: Path, pairs: list[tuple[str, str]], cams: dict, specs: list[str], desc: str,
+             resize_max: int = 1024) -> dict[str, dict]:
+    """Relative pose error of each pair (essential matrix, LoFTR's protocol) and its AUC@5/10/20;
+    every method sees images of at most ``resize_max`` px (keypoints back in original pixels)."""
     results = {}
     for spec in specs:
-        matcher = matchers.load(spec)
+        matcher = matchers.load(spec, resize_max=resize_max)
         errors, counts = [], []
-        for a, b in tqdm(list(zip(names[:-1], names[1:])), desc=f"temple {spec}", leave=False):
+        for a, b in tqdm(pairs, desc=f"{desc} {spec}", leave=False):
             im0, im1 = read_image(folder / a, grayscale=False), read_image(folder / b, grayscale=False)
             out = matcher.match(im0, im1)
             (K0, T0), (K1, T1) = cams[a], cams[b]
             T_0to1 = T1 @ np.linalg.inv(T0)
-            # hloc frame (integer centres) -> the pixel frame of Middlebury's K (+0.5, COLMAP-like)
+            # hloc frame (integer centres) -> the pixel frame of the reference K (+0.5, COLMAP-like)
             est = metrics.estimate_pose(out["keypoints0"] + 0.5, out["keypoints1"] + 0.5, K0, K1)
             errors.append(metrics.pose_error(T_0to1, *(est[:2] if est else (None, None))))
             counts.append(len(out["scores"]))
@@ -106,14 +138,15 @@ def main() -> None:
     parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                         help="matcher specs (default: sgformer = the shipped demo weights, sift, and the "
                              "shipped LoFTR baseline when present: %(default)s)")
-    parser.add_argument("--sets", default="photos,skimage", help="held-out texture sets (default: %(default)s)")
+    parser.add_argument("--sets", default="photos,skimage",
+                        help="held-out texture sets, or 'none' for the real pose sets only (default: %(default)s)")
     parser.add_argument("--sequences", type=int, default=6, help="held-out i_ and v_ sequences each (default: 6)")
     parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     specs = args.methods.split(",")
 
-    for name in args.sets.split(","):
+    for name in [n for n in args.sets.split(",") if n and n != "none"]:
         textures, source = held_out_textures(name)
         if textures is None:
             logger.warning("Skipping the %s set: %s", name, source)
@@ -131,10 +164,11 @@ def main() -> None:
         res = megadepth.main(mega, args.outputs / "megadepth_sample", specs, scene_info=mega / "sample.npz")
         print("\n## Real MegaDepth sample pair (../shared/data/megadepth_sample)\n")
         print(res["table"])
-    temple = SHARED / "middlebury_temple"
-    if (temple / "templeSR_par.txt").is_file():
-        res = temple_pose_auc(temple, specs)
-        print("\n## Middlebury templeSparseRing, 10 adjacent upright pairs: pose AUC@5/10/20 (LoFTR protocol)\n")
+    titles = {"temple": "Middlebury templeSparseRing, 10 adjacent upright pairs",
+              "maupertuis": "maupertuis, all 6 pairs of its 4 drone photos (COLMAP reference model)"}
+    for name, (folder, pairs, cams) in real_pose_sets().items():
+        res = pose_auc(folder, pairs, cams, specs, name)
+        print(f"\n## {titles[name]}: pose AUC@5/10/20 (LoFTR protocol)\n")
         print("| method | AUC@5 | AUC@10 | AUC@20 | median error (deg) | matches/pair |")
         print("|---|---|---|---|---|---|")
         for spec, r in res.items():

@@ -23,9 +23,18 @@ and a resized index r maps to the original index ``(r + 0.5) * scale - 0.5`` -- 
 renders of :mod:`sgformer_hloc.synthetic`. ``half_pixel=False`` reproduces LoFTR (indices fed to
 the intrinsics, ``r * scale``); the two differ by about half an original pixel.
 
-A batch may mix depth and homography pairs: an element is supervised by its homography if the batch
-has ``H_0to1`` and that element's matrix is non-zero (the collate fills zeros for depth pairs),
-otherwise by depth.
+A batch may mix depth, homography and teacher pairs: an element is supervised by its homography if
+the batch has ``H_0to1`` and that element's matrix is non-zero (the collate fills zeros for depth
+pairs), by its sparse correspondences ``corr0`` / ``corr1`` (resized frame, invalid rows at
+``INVALID_COORD``; :mod:`.data.teacher`) if it has any, otherwise by depth.
+
+Sparse correspondences: each valid correspondence goes to the coarse cell of image 0 whose grid
+point is nearest its image-0 point; a cell keeps the correspondence nearest its grid point, if
+within ``sparse_max_dist`` (2 px; the resized frame). The grid point's warp is taken as the
+correspondence's image-1 point moved by the same (sub-cell) offset, a local translation that is
+off by at most that offset times the local scale change; its nearest image-1 cell is the coarse GT
+(one image-0 cell per image-1 cell: the nearest wins). Cells without a correspondence get no GT,
+so, as with LoFTR's NLL over GT matches, unlabelled cells only enter through the softmax.
 """
 
 from __future__ import annotations
@@ -117,9 +126,35 @@ def _is_homography_pair(data: Mapping[str, Any], b: int) -> bool:
     return "H_0to1" in data and bool(data["H_0to1"][b].abs().sum() > 0)
 
 
+def _is_sparse_pair(data: Mapping[str, Any], b: int) -> bool:
+    return "corr0" in data and bool((data["corr0"][b, :, 0] > INVALID_COORD / 2).any())
+
+
+def sparse_grid_warp(corr0: torch.Tensor, corr1: torch.Tensor, h0: int, w0: int, scale: int,
+                     max_dist: float = 2.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Warp of image 0's coarse grid points from sparse correspondences (see module docstring):
+    ``(w_pt0 (L, 2), valid (L,))`` in the resized frame."""
+    ok = corr0[:, 0] > INVALID_COORD / 2
+    c0, c1 = corr0[ok].double(), corr1[ok].double()
+    cell = (c0 / scale).round().long()
+    inside = (cell[:, 0] >= 0) & (cell[:, 0] < w0) & (cell[:, 1] >= 0) & (cell[:, 1] < h0)
+    c0, c1, cell = c0[inside], c1[inside], cell[inside]
+    grid = cell.double() * scale
+    dist = (c0 - grid).norm(dim=1)
+    near = dist <= max_dist
+    c0, c1, grid, dist, idx = c0[near], c1[near], grid[near], dist[near], (cell[:, 0] + cell[:, 1] * w0)[near]
+    w_pt0 = torch.full((h0 * w0, 2), INVALID_COORD, dtype=torch.float64, device=corr0.device)
+    valid = torch.zeros(h0 * w0, dtype=torch.bool, device=corr0.device)
+    if len(idx):
+        order = torch.argsort(dist, descending=True)  # the nearest correspondence is written last
+        w_pt0[idx[order]] = c1[order] + (grid[order] - c0[order])
+        valid[idx] = True
+    return w_pt0.float(), valid
+
+
 def compute_supervision_coarse(data: dict[str, Any], conf: Mapping[str, Any], *,
                                depth_check: bool = False, depth_thr: float = 0.2,
-                               half_pixel: bool = True) -> None:
+                               half_pixel: bool = True, sparse_max_dist: float = 2.0) -> None:
     """Write LoFTR's coarse supervision into ``data`` (see module docstring and CONTRACT.md).
 
     Writes ``conf_matrix_gt`` (B, L, S) float, ``spv_b_ids``/``spv_i_ids``/``spv_j_ids`` (long),
@@ -142,6 +177,24 @@ def compute_supervision_coarse(data: dict[str, Any], conf: Mapping[str, Any], *,
     b_ids, i_ids, j_ids = [], [], []
     ar0 = torch.arange(h0 * w0, device=device)
     for b in range(B):
+        if _is_sparse_pair(data, b):
+            w_pt0, v0 = sparse_grid_warp(data["corr0"][b], data["corr1"][b], h0, w0, scale, sparse_max_dist)
+            v0 = v0 & m0[b]
+            w_pt0_all[b] = torch.where(v0[:, None], w_pt0, torch.full_like(w_pt0, INVALID_COORD))
+            idx1 = _nearest_cell(w_pt0, v0, m1[b], h1, w1, scale)
+            d = (w_pt0 - pt1_i[idx1]).norm(dim=1)
+            cand = v0 & (ar0 != 0) & (idx1 != 0)
+            # one image-0 cell per image-1 cell: keep the nearest (scatter in decreasing distance)
+            owner = torch.full((h1 * w1,), -1, dtype=torch.long, device=device)
+            i_c = ar0[cand][torch.argsort(d[cand], descending=True)]
+            owner[idx1[i_c]] = i_c
+            correct = cand & (owner[idx1] == ar0)
+            i, j = ar0[correct], idx1[correct]
+            conf_gt[b, i, j] = 1.0
+            b_ids.append(torch.full_like(i, b))
+            i_ids.append(i)
+            j_ids.append(j)
+            continue
         if _is_homography_pair(data, b):
             H = data["H_0to1"][b]
             w_pt0, v0 = warp_points_homography(pt0_i, H)

@@ -28,7 +28,17 @@ _FILL = {
     "K0": lambda: torch.eye(3), "K1": lambda: torch.eye(3),
     "T_0to1": lambda: torch.eye(4), "T_1to0": lambda: torch.eye(4),
     "H_0to1": lambda: torch.zeros(3, 3),
+    # teacher pairs (.teacher): sparse correspondences; all rows invalid for the other kinds
+    "corr0": lambda: _invalid_corr(), "corr1": lambda: _invalid_corr(),
+    "scale0": lambda: torch.ones(2), "scale1": lambda: torch.ones(2),
 }
+
+
+def _invalid_corr() -> torch.Tensor:
+    from ..supervision import INVALID_COORD
+    from .teacher import MAX_CORR
+
+    return torch.full((MAX_CORR, 2), INVALID_COORD)
 
 
 def resize_pad(image: np.ndarray, resize: int | None, df: int = 8, pad_to: int | None = None,
