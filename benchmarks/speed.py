@@ -6,6 +6,14 @@ machine noise hits all of them alike. Peak memory is measured per model in a fre
 them, except through the number of coarse matches that reach the fine stage (printed).
 
     python benchmarks/speed.py [--runs 5] [--threads 2] [--size 640 480]
+
+``--end-to-end``: instead, ``matcher.match(image0, image1)`` of :mod:`sgformer_hloc.matchers` on a
+real pair (default: the MegaDepth sample pair of ../shared/data, else a rendered pair) at
+``--resize-max`` (default 640): the shipped SGFormer weights, OpenCV SIFT and the pretrained
+baselines (``disk_lg``, ``aliked_lg``, ``xfeat``, ``xfeat_lg``) when installed; detection of both
+images included (their caches are cleared every run); ratio to SIFT, matches per pair.
+
+    python benchmarks/speed.py --end-to-end [--runs 3] [--threads 2] [--resize-max 640]
 """
 
 from __future__ import annotations
@@ -88,15 +96,70 @@ def worker(name: str, width: int, height: int, threads: int) -> None:
     print(json.dumps({"peak_rss_mb": peak}))
 
 
+def real_pair() -> tuple[str, "np.ndarray", "np.ndarray"]:
+    """The MegaDepth sample pair of ../shared/data, else a rendered pair of the town square."""
+    from sgformer_hloc import synthetic
+    from sgformer_hloc.images import read_image
+
+    mega = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "megadepth_sample"
+    images = sorted(mega.glob("*.jpg"))
+    if len(images) >= 2:
+        return "MegaDepth sample pair", read_image(images[0], grayscale=False), read_image(images[1], grayscale=False)
+    world = synthetic.town_square(0)
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    cams = synthetic.scattered_cameras(rng, world, 2, (1024, 768))
+    return "rendered pair", *(synthetic.render(world, c).image for c in cams)
+
+
+def end_to_end(specs: list[str], runs: int, resize_max: int) -> None:
+    """Time ``match()`` of each matcher on the same real pair, interleaved rounds."""
+    from sgformer_hloc import matchers
+
+    label, im0, im1 = real_pair()
+    built = {s: matchers.load(s, resize_max=resize_max) for s in specs}
+    times, counts = defaultdict(list), {}
+    for spec, m in built.items():  # warm-up
+        counts[spec] = len(m.match(im0, im1)["scores"])
+    for _ in range(runs):
+        for spec, m in built.items():
+            getattr(m, "_cache", {}).clear()  # sparse baselines cache detections by content
+            t = time.perf_counter()
+            m.match(im0, im1)
+            times[spec].append(time.perf_counter() - t)
+    base = statistics.median(times["sift"]) if "sift" in times else None
+    print(f"\n{label} ({im0.shape[1]}x{im0.shape[0]}, {im1.shape[1]}x{im1.shape[0]}) -> longest side "
+          f"{resize_max}, {torch.get_num_threads()} threads, median of {runs} runs, both detections included\n")
+    print("| matcher | s / pair | ratio to SIFT | matches |")
+    print("|---|---|---|---|")
+    for spec in specs:
+        med = statistics.median(times[spec])
+        print(f"| {spec} | {med:.2f} | {med / base:.2f} | {counts[spec]} |" if base else
+              f"| {spec} | {med:.2f} | - | {counts[spec]} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=5, help="timed runs per model (default: 5)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
     parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(MODELS))
+    parser.add_argument("--end-to-end", action="store_true",
+                        help="time matchers.load(...).match() on a real pair instead (see above)")
+    parser.add_argument("--matchers", default=None,
+                        help="--end-to-end: comma-separated specs (default: sgformer, sift and the installed baselines)")
+    parser.add_argument("--resize-max", type=int, default=640, help="--end-to-end: longest side (default: 640)")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     w, h = args.size
+    if args.end_to_end:
+        from sgformer_hloc import baselines
+
+        torch.set_num_threads(args.threads)
+        specs = (args.matchers.split(",") if args.matchers else
+                 ["sgformer", "sift"] + [b for b in baselines.NAMES if baselines.available(b)])
+        return end_to_end(specs, args.runs, args.resize_max)
     if args.worker:
         return worker(args.worker, w, h, args.threads)
     torch.set_num_threads(args.threads)

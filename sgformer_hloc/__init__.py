@@ -2,6 +2,24 @@
 
 __version__ = "0.1.0"
 
+# pycolmap's wheel exports its bundled zlib-ng globally: any zlib user loaded *after* it (Python's
+# zlib, Pillow and so matplotlib's PNG writer, OpenCV's PNG encoder) mixes the two and aborts in
+# free(). Loading them first binds them to their own zlib, so every module of this package is safe
+# whatever is imported next; a user who imports pycolmap before this package is warned.
+import sys as _sys  # noqa: E402
+
+_PYCOLMAP_FIRST = "pycolmap" in _sys.modules and "PIL._imaging" not in _sys.modules
+import zlib as _zlib  # noqa: E402,F401
+import cv2 as _cv2  # noqa: E402,F401
+import PIL.Image as _PIL_Image  # noqa: E402,F401
+
+if _PYCOLMAP_FIRST:
+    import logging as _logging
+
+    _logging.getLogger(__name__).warning(
+        "pycolmap was imported before sgformer_hloc (and Pillow): PNG writes may abort (pycolmap's "
+        "bundled zlib). Import sgformer_hloc first.")
+
 from . import confs  # noqa: E402  (subscriptable: sgformer_hloc.confs["sgformer_aachen"])
 from .model import CheckpointError, build_model, load_checkpoint, match_pair, save_checkpoint  # noqa: E402
 

@@ -41,10 +41,19 @@ def test_register_is_idempotent_and_dynamic_load_finds_one_class():
 
 
 def test_clear_message_without_hloc(monkeypatch):
+    """hloc hidden (not assumed absent: users run this suite where the real hloc is installed)."""
+    import importlib.abc
+
+    class HideHloc(importlib.abc.MetaPathFinder):
+        def find_spec(self, fullname, path=None, target=None):
+            if fullname == "hloc" or fullname.startswith("hloc."):
+                raise ModuleNotFoundError(f"No module named {fullname!r}", name=fullname)
+            return None
+
     for name in list(sys.modules):
         if name == "hloc" or name.startswith("hloc."):
             monkeypatch.delitem(sys.modules, name)
-    monkeypatch.setattr(sys, "path", [p for p in sys.path if Path(p).resolve() != STUB.resolve()])
+    monkeypatch.setattr(sys, "meta_path", [HideHloc()] + sys.meta_path)
     with pytest.raises(hloc_plugin.HlocNotFoundError, match="(?s)not on PyPI.*git clone"):
         hloc_plugin.register()
 
