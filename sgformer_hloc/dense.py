@@ -721,6 +721,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             return features_q, matches_path
 
         work = _work_dir(matches_path)
+        work_existed = work.exists()
         model: torch.nn.Module | None = None
         journal = hio.PairJournal(work / "journal.bin", {"fingerprint": fingerprint_obj})
         try:
@@ -736,9 +737,17 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             logger.info("Resuming: %d of %d pairs are already matched in %s.", len(in_journal),
                         len(pending), journal.path)
 
-        # ---- inputs: all bad images in one error, before matching
+        # ---- inputs: all bad images in one error, before matching; a refused run leaves nothing
         if to_match:
-            check_images(image_dir, {n for p in to_match for n in p}, max(1, num_workers))
+            try:
+                check_images(image_dir, {n for p in to_match for n in p}, max(1, num_workers))
+            except Exception:
+                if not journal.index:  # it holds no result: nothing to keep for a rerun
+                    journal.close()
+                    (work / "journal.bin").unlink(missing_ok=True)
+                    if not work_existed and work.exists() and not any(work.iterdir()):
+                        work.rmdir()
+                raise
         stats.setup = time.perf_counter() - t_start
 
         # ---- dense matching

@@ -369,6 +369,8 @@ def test_bad_images_one_error_before_matching(scene, tmp_path):
     assert "3 of 5 images" in text
     assert "db/0001.png: unreadable" in text and "db/0002.png: unreadable" in text
     assert "missing.png: missing" in text and m.calls == 0
+    out = tmp_path / "out"  # a refused run leaves nothing behind (no work folder, journal or lock)
+    assert not out.exists() or not list(out.iterdir()), sorted(p.name for p in out.iterdir())
 
 
 def _write_formats(src_gray: np.ndarray, folder: Path) -> dict[str, Path]:
