@@ -29,6 +29,14 @@ Differences from hloc, all deliberate:
 - ``overwrite=True`` rebuilds the keypoints of every image of the listed pairs from scratch and
   drops stored pairs of those images that are not in the list (their indices would be stale);
 - an image with no matches gets ``keypoints`` of shape (0, 2) (hloc writes shape (0,));
+- a cell's keypoint is the score-weighted mean of the raw points in its best sub-bin, not the
+  sub-bin's centre: hloc's rule ``round((k + 0.5) / 2) * 2 - 0.5`` puts SGFormer's (and LoFTR's)
+  grid-side points at ``8 n`` on a sub-bin edge and moves every one of them by -0.5 px, a
+  systematic shift of the whole keypoint set (measured on a generated pair with a known homography
+  and exact grid-shaped matches: median match error vector (-0.51, -0.50) px with hloc's rule,
+  (0.00, 0.00) px with the mean; ``tests/test_dense.py::test_quantization_keeps_keypoints_unbiased``);
+  the cells, sub-bins and their selection are hloc's; conf ``cell_keypoint: center`` restores
+  hloc's exact rule;
 - self-pairs are skipped; two pairs whose hloc keys collide (``a/b.jpg`` vs ``a-b.jpg``) are an error;
 - ``keypoints`` carry an ``uncertainty`` attribute in original-image pixels (the resize factor,
   like hloc's detectors with ``detection_noise=1``), which ``hloc.triangulation`` reads.
@@ -294,13 +302,16 @@ def _row_keys(arr: np.ndarray) -> list[tuple[float, float]]:
 
 class ImageBins:
     """Keypoint cells of one image being built: cell ids in order of first appearance, summed
-    scores per (cell, sub-bin); the best sub-bin of a cell becomes its keypoint."""
+    scores per (cell, sub-bin); the best sub-bin of a cell becomes its keypoint, placed at the
+    score-weighted mean of the raw points that fell into it (hloc places it at the sub-bin's
+    centre, which moves points that sit on a sub-bin edge, such as SGFormer's grid side at 8 n,
+    by half a sub-bin: see the module docstring)."""
 
     COMPACT_ROWS = 1 << 20
 
     def __init__(self) -> None:
         self.cell_ids: dict[tuple[float, float], int] = {}
-        self.rows: list[tuple[np.ndarray, ...]] = []  # (cell id, bin xy, score, first seq)
+        self.rows: list[tuple[np.ndarray, ...]] = []  # (cell id, bin xy, score, first seq, score * xy)
         self.n_rows = 0
         self.seq = 0
 
@@ -321,12 +332,16 @@ class ImageBins:
             ids[u] = cid
         return ids[inverse.reshape(-1)]
 
-    def add(self, cells: np.ndarray, bins: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    def add(self, cells: np.ndarray, bins: np.ndarray, scores: np.ndarray,
+            points: np.ndarray | None = None) -> np.ndarray:
+        """Add matches: their cells, sub-bins, scores and raw positions (default: the sub-bins)."""
         ids = self.lookup(cells, add=True)
         n = len(ids)
         if n:
             seq = np.arange(self.seq, self.seq + n, dtype=np.int64)
-            self.rows.append((ids, bins.astype(np.float32), scores.astype(np.float64), seq))
+            scores = scores.astype(np.float64)
+            pts = (bins if points is None else points).astype(np.float64).reshape(-1, 2)
+            self.rows.append((ids, bins.astype(np.float32), scores, seq, pts * scores[:, None]))
             self.seq += n
             self.n_rows += n
             if self.n_rows > self.COMPACT_ROWS:
@@ -339,12 +354,14 @@ class ImageBins:
         bins = np.concatenate([r[1] for r in self.rows])
         scores = np.concatenate([r[2] for r in self.rows])
         seq = np.concatenate([r[3] for r in self.rows])
+        wpts = np.concatenate([r[4] for r in self.rows])
         order = np.lexsort((seq, bins[:, 1], bins[:, 0], ids))
-        ids, bins, scores, seq = ids[order], bins[order], scores[order], seq[order]
+        ids, bins, scores, seq, wpts = ids[order], bins[order], scores[order], seq[order], wpts[order]
         new = np.ones(len(ids), dtype=bool)
         new[1:] = (ids[1:] != ids[:-1]) | np.any(bins[1:] != bins[:-1], axis=1)
         starts = np.flatnonzero(new)
-        return (ids[starts], bins[starts], np.add.reduceat(scores, starts), seq[starts])
+        return (ids[starts], bins[starts], np.add.reduceat(scores, starts), seq[starts],
+                np.add.reduceat(wpts, starts, axis=0))
 
     def finalize(self, max_kps: int | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keypoints (K, 2) float32, score (K,) float32, cell id -> keypoint index or -1)."""
@@ -352,16 +369,18 @@ class ImageBins:
         if n_cells == 0:
             return (np.zeros((0, 2), np.float32), np.zeros(0, np.float32),
                     np.zeros(0, np.int64))
-        ids, bins, sums, seq = self._grouped()
+        ids, bins, sums, seq, wpts = self._grouped()
         # best sub-bin per cell: highest summed score, ties -> the sub-bin seen first
         order = np.lexsort((seq, -sums, ids))
-        ids, bins, sums = ids[order], bins[order], sums[order]
+        ids, bins, sums, wpts = ids[order], bins[order], sums[order], wpts[order]
         first = np.ones(len(ids), dtype=bool)
         first[1:] = ids[1:] != ids[:-1]
         kpts = np.empty((n_cells, 2), np.float32)
         score = np.empty(n_cells, np.float64)
-        kpts[ids[first]] = bins[first]
-        score[ids[first]] = sums[first]
+        w = sums[first]
+        mean = np.where(w[:, None] > 0, wpts[first] / np.where(w > 0, w, 1.0)[:, None], bins[first])
+        kpts[ids[first]] = mean.astype(np.float32)
+        score[ids[first]] = w
         cell_to_kp = np.arange(n_cells, dtype=np.int64)
         if max_kps:
             keep = np.argsort(-score, kind="stable")[:max_kps]
@@ -659,6 +678,9 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             raise ValueError(f"conf lacks {key!r}: {conf}")
     if conf["max_error"] < 0:
         raise ValueError(f"max_error must be >= 0, got {conf['max_error']}")
+    conf.setdefault("cell_keypoint", "mean")
+    if conf["cell_keypoint"] not in ("mean", "center"):
+        raise ValueError(f"cell_keypoint must be 'mean' (default) or 'center' (hloc's rule), got {conf['cell_keypoint']!r}")
     pairs, image_dir = Path(pairs), Path(image_dir)
     features_q, matches_path = _resolve_paths(conf, pairs, export_dir, matches, features)
     refs = _normalize_refs(features_ref)
@@ -678,7 +700,8 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
         model_prov["preset"] = _resolved_preset(conf["model"])
         model_prov["weights_sha256"] = weights_sha
     fingerprint_obj = {"model": model_prov, "preprocessing": conf["preprocessing"],
-                       "max_error": conf["max_error"], "cell_size": conf["cell_size"]}
+                       "max_error": conf["max_error"], "cell_size": conf["cell_size"],
+                       "cell_keypoint": conf["cell_keypoint"]}
     fingerprint = json.dumps(fingerprint_obj, sort_keys=True, default=str)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     num_workers = default_num_workers() if num_workers is None else int(num_workers)
@@ -899,8 +922,8 @@ def _finalize(conf: dict, pending: list[Pair], journal: hio.PairJournal, feature
                 continue
             ps, pb = _side_rule(conf, upd, other, max_kps)
             k = arrays[f"keypoints{side}"]
-            bins.setdefault(name, ImageBins()).add(to_cpts(k, ps), to_cpts(k, pb),
-                                                   arrays["scores"])
+            bins.setdefault(name, ImageBins()).add(to_cpts(k, ps), to_cpts(k, pb), arrays["scores"],
+                                                   k if conf["cell_keypoint"] == "mean" else None)
             scales.setdefault(name, float(np.mean(info[f"scale{side}"])))
         for name in (name0, name1):
             remaining[name] -= 1

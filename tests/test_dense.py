@@ -11,6 +11,7 @@ import warnings
 from pathlib import Path
 
 import cv2
+import torch
 import h5py
 import numpy as np
 import pytest
@@ -201,9 +202,12 @@ def test_localization_pass_keeps_reference_and_does_not_quantize(scene, passes):
     # unquantized: every query keypoint is a raw refined point (only exact duplicates merged)
     assert len(kq) == len(np.unique(raw, axis=0))
     assert set(map(tuple, kq.tolist())) == set(map(tuple, raw.tolist()))
-    # db keypoints were quantized: on the 2-px sub-bin centres
+    # db keypoints were quantized: one per 8-px cell, each inside its 2-px sub-bin (at the mean
+    # of the raw points that fell into it)
     kd = hio.get_keypoints(feats, scene.db[0])
-    np.testing.assert_allclose((kd + 0.5) / 2, np.round((kd + 0.5) / 2), atol=1e-3)
+    assert np.all(np.abs(kd - dense.to_cpts(kd, 2)) <= 1.0 + 1e-3)
+    cells = dense.to_cpts(kd, 8)
+    assert len(np.unique(cells, axis=0)) == len(kd)
 
 
 def test_rerun_skips_done_pairs(scene, passes, tmp_path):
@@ -518,3 +522,52 @@ def test_demo_weights_pipeline(scene, tmp_path):
     rec = colmap.triangulation_from_reference(tmp_path / "sfm", scene.reference, scene.image_dir,
                                               scene.db_pairs, feats, matches)
     assert rec.num_points3D() > 50
+
+
+class _HomographyOracle:
+    """Exact SGFormer-shaped matches of a known homography: image-1 points on the 8-px grid
+    (coarse side), their exact sub-pixel positions in image 0 (refined side)."""
+
+    provenance = {"matcher": "homography-oracle"}
+
+    def __init__(self, H_0to1: np.ndarray):
+        self.H_1to0 = np.linalg.inv(H_0to1)
+
+    def __call__(self, data: dict) -> dict:
+        h1, w1 = data["image1"].shape[-2:]
+        h0, w0 = data["image0"].shape[-2:]
+        H = self.H_1to0 if data["name0"] == "a.png" else np.linalg.inv(self.H_1to0)
+        ys, xs = np.mgrid[0:h1:8, 0:w1:8]
+        k1 = np.stack([xs.ravel(), ys.ravel()], 1).astype(np.float64)
+        p = np.c_[k1, np.ones(len(k1))] @ H.T
+        k0 = p[:, :2] / p[:, 2:]
+        ok = (k0[:, 0] >= 0) & (k0[:, 0] <= w0 - 1) & (k0[:, 1] >= 0) & (k0[:, 1] <= h0 - 1)
+        return {"keypoints0": torch.from_numpy(k0[ok]).float(), "keypoints1": torch.from_numpy(k1[ok]).float(),
+                "scores": torch.linspace(0.3, 1.0, int(ok.sum()))}
+
+
+def test_quantization_keeps_keypoints_unbiased(tmp_path):
+    """hloc's sub-bin centres move the grid side by -0.5 px (measured with hloc's rule: median error
+    vector (-0.51, -0.50) px on these exact matches); the weighted mean of the sub-bin's raw points
+    keeps them exact (0.00 px)."""
+    images = tmp_path / "im"
+    images.mkdir()
+    tex = (np.random.default_rng(0).random((240, 320)) * 255).astype(np.uint8)
+    H = np.array([[1.02, 0.03, 3.3], [-0.02, 0.99, -2.7], [2e-5, 1e-5, 1.0]])
+    cv2.imwrite(str(images / "a.png"), tex)
+    cv2.imwrite(str(images / "b.png"), cv2.warpPerspective(tex, H, (320, 240)))
+    cv2.imwrite(str(images / "c.png"), tex)
+    pairs = tmp_path / "pairs.txt"
+    hio.write_pairs(pairs, [("a.png", "b.png")])
+    feats, matches = dense.main(aachen(), pairs, images, tmp_path / "out", matcher=_HomographyOracle(H),
+                                num_workers=0)
+    m, _ = hio.get_matches(matches, "a.png", "b.png")
+    k0, k1 = hio.get_keypoints(feats, "a.png")[m[:, 0]], hio.get_keypoints(feats, "b.png")[m[:, 1]]
+    p = np.c_[k0, np.ones(len(k0))] @ H.T
+    d = k1 - p[:, :2] / p[:, 2:]
+    bias = np.median(d, axis=0)
+    print(f"{len(m)} matches; median error vector {np.round(bias, 3).tolist()} px, "
+          f"median error {np.median(np.linalg.norm(d, axis=1)):.3f} px")
+    assert len(m) > 500
+    assert np.all(np.abs(bias) <= 0.05)
+    assert np.median(np.linalg.norm(d, axis=1)) < 0.05

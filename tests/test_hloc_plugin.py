@@ -83,7 +83,7 @@ def test_stub_hloc_match_dense_end_to_end_equals_ours(tmp_path):
     from hloc import match_dense
     from hloc.utils import io as hloc_io
     scene = tk.make_scene(tmp_path / "scene", n_db=3, n_query=1, size=(224, 160), reference=False)
-    conf = tiny_conf()
+    conf = {**tiny_conf(), "cell_keypoint": "center"}  # hloc's sub-bin-centre rule, for equality
     (tmp_path / "hloc").mkdir()  # hloc's match_dense does not create export_dir
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
