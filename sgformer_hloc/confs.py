@@ -43,9 +43,6 @@ def _conf(output: str, max_error: int, cell_size: int) -> dict[str, Any]:
         "preprocessing": dict(PREPROCESSING_DEFAULTS),
         "max_error": max_error,  # max distance (px) of a match to its assigned keypoint
         "cell_size": cell_size,  # quantization cell (px): at most one keypoint per cell
-        # where a cell's keypoint goes: "mean" of its best sub-bin's points (sgformer_hloc.dense),
-        # or "center" of that sub-bin (hloc's rule, -0.5 px on grid-side points); hloc ignores it
-        "cell_keypoint": "mean",
     }
 
 
