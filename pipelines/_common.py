@@ -34,6 +34,7 @@ import sgformer_hloc
 from sgformer_hloc import io as hio
 from sgformer_hloc import matchers
 from sgformer_hloc.images import ImageError
+from sgformer_hloc.progress import progress
 
 logger = logging.getLogger("sgformer_hloc.pipelines")
 
@@ -255,7 +256,7 @@ def run_method(method: Method, pairs: Sequence[tuple[str, str]], job: str, setti
         if missing:
             logger.info("%s: %d of %d pairs to compute (cache %s)", method.label, len(missing), len(pairs), cache.path)
             matcher = load_matcher(method, **(matcher_kwargs or {}))
-            for pair in tqdm(missing, desc=f"{job} {method.label}", unit="pair"):
+            for pair in progress(missing, desc=f"{job} {method.label}", unit="pair"):
                 start = time.perf_counter()
                 arrays, extra = compute(matcher, pair)
                 extra.setdefault("time_s", time.perf_counter() - start)

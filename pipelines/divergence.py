@@ -56,6 +56,7 @@ from sgformer_hloc.images import read_image, resize_to, resized_size
 from . import _common as C
 from . import hpatches as HP
 from . import megadepth as MD
+from sgformer_hloc.progress import progress
 
 logger = logging.getLogger("sgformer_hloc.pipelines.divergence")
 
@@ -326,7 +327,7 @@ def main(outputs: str | Path, methods: str | Sequence[str] = "sgformer,sift", da
 
     names = [f"{k[0]} {k[1]}" for k in keys]
     per_pair = {r.method.label: {} for r in runs}
-    for pair, name in tqdm(list(zip(div_pairs, names)), desc="indicators", unit="pair"):
+    for pair, name in progress(list(zip(div_pairs, names)), desc="indicators", unit="pair"):
         _, extra = runs[0].records[pair.key]
         masks = overlap_masks(pair, [tuple(extra["size0"]), tuple(extra["size1"])])
         for run in runs:

@@ -59,13 +59,13 @@ import numpy as np
 import PIL.Image  # noqa: F401  (before pycolmap, whose bundled zlib breaks later PNG writes)
 import pycolmap
 import torch
-from tqdm import tqdm
 
 import sgformer_hloc
 from sgformer_hloc import colmap, confs, dense, matchers, retrieval
 from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
 from sgformer_hloc.images import ImageError
+from sgformer_hloc.progress import progress
 
 from ._common import DatasetError, setup_logging
 
@@ -595,7 +595,7 @@ def localize_queries(rec: pycolmap.Reconstruction, queries: Queries, retrieved: 
     retrieved images), ``reason`` for failures."""
     estimation = {"ransac": {"max_error": float(ransac_thresh), "random_seed": int(seed)}}
     results: dict[str, dict] = {}
-    for name in tqdm(queries.names, desc="localization", unit="query", disable=None):
+    for name in progress(queries.names, desc="localization", unit="query"):
         camera = queries.cameras[name]
         dbs = list(retrieved.get(name, []))
         entry: dict[str, Any] = {"success": False, "cam_from_world": None, "num_inliers": 0,

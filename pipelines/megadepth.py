@@ -56,6 +56,7 @@ from sgformer_hloc import viz
 from sgformer_hloc.images import read_image, resize_to, resized_size
 
 from . import _common as C
+from sgformer_hloc.progress import progress
 
 logger = logging.getLogger("sgformer_hloc.pipelines.megadepth")
 
@@ -334,7 +335,7 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
                            {"resize_max": resize_max, "match_threshold": match_threshold, "device": device})
         runs.append(run)
         ev = {key: evaluate_pair(arrays, by_key[key], ransac_thresh)
-              for key, (arrays, _) in tqdm(run.records.items(), desc=f"pose {method.label}", unit="pair")}
+              for key, (arrays, _) in progress(run.records.items(), desc=f"pose {method.label}", unit="pair", total=len(run.records))}
         evaluations[method.label] = ev
         res = aggregate(ev)
         res["per_pair"] = {f"{k[0]} {k[1]}": {kk: v for kk, v in r.items() if kk != "epi_errs"} for k, r in ev.items()}

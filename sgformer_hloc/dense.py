@@ -76,11 +76,11 @@ import h5py
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
 from . import io as hio
 from .confs import MODEL_DEFAULTS, PREPROCESSING_DEFAULTS
 from .images import ImageError, read_image, resize_tensor
+from .progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -825,8 +825,7 @@ def _match_pairs(call: Callable, pairs: list[Pair], image_dir: Path, preprocessi
         pin_memory=device.type == "cuda", prefetch_factor=2 if workers else None)
     # (no cv2.setNumThreads in the workers: after fork it can deadlock on the parent's pool)
     forward = 0.0
-    for item in tqdm(loader, total=len(pairs), unit="pair", smoothing=0.1, desc="dense matching",
-                     disable=None):
+    for item in progress(loader, total=len(pairs), unit="pair", smoothing=0.1, desc="dense matching"):
         name0, name1 = pairs[item["index"]]
         image0 = item["image0"].to(device, non_blocking=True)
         image1 = item["image1"].to(device, non_blocking=True)

@@ -35,10 +35,10 @@ from pathlib import Path
 import cv2
 import h5py
 import numpy as np
-from tqdm import tqdm
 
 from . import io as hio
 from .images import read_image
+from .progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -381,7 +381,7 @@ def _read_local(image_dir: Path, names: Sequence[str], features: LocalFeatures,
         raise RetrievalError(f"{len(missing)} images for retrieval are missing in {image_dir}: "
                              f"{missing[:10]}{' ...' if len(missing) > 10 else ''}")
     out = {}
-    for name in tqdm(names, desc=desc, unit="image", disable=None):
+    for name in progress(names, desc=desc, unit="image"):
         out[name] = features(read_image(image_dir / name, grayscale=True))
     return out
 

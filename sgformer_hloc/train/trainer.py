@@ -549,10 +549,10 @@ class Trainer:
         bar = None
         in_update = False
         try:
-            from tqdm import tqdm
+            from ..progress import progress
 
-            bar = tqdm(total=self.max_steps, initial=self.step, disable=not (t["progress"] and d.is_main),
-                       dynamic_ncols=True, desc="train")
+            bar = progress(total=self.max_steps, initial=self.step, disable=not (t["progress"] and d.is_main),
+                           dynamic_ncols=True, desc="train", unit="step")
             while not reason:
                 self.sampler.set_epoch(self.epoch, start=self.epoch_batches * self.batch_size)
                 self.loader_generator.manual_seed(int(self.cfg["seed"]) * 1000 + self.epoch)

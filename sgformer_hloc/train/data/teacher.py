@@ -37,12 +37,12 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from ...images import read_image
 from ..supervision import INVALID_COORD as INVALID
 from .common import PairDataset, read_gray, resize_pad
 from .homography import list_images
+from ...progress import progress
 
 logger = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
         _write_atomic(manifest_path, lambda p: p.write_text(json.dumps(manifest, indent=1)))
 
     last = time.monotonic()
-    for p0, p1 in tqdm(todo, desc=f"labelling ({teacher})"):
+    for p0, p1 in progress(todo, desc=f"labelling ({teacher})", unit="pair"):
         pid = _pair_id(p0, p1)
         try:
             im0, im1 = read_image(p0, grayscale=False), read_image(p1, grayscale=False)
