@@ -252,12 +252,10 @@ def matching_setup(matcher: str = "sgformer", conf_name: str = "sgformer_aachen"
 
 def run_dense(setup: MatchingSetup, pairs: Path, image_dir: Path, export_dir: Path | None = None,
               features: Path | None = None, matches: Path | None = None, max_kps: int | None = 8192,
-              overwrite: bool = False, num_workers: int = 0) -> tuple[Path, Path]:
-    """:func:`sgformer_hloc.dense.main` with the set-up's conf and hook.
-
-    Images are decoded in this process (``num_workers=0``): a DataLoader worker forked after
-    OpenCV's thread pool ran in the parent (SIFT, retrieval, resizing) hangs in
-    ``cv2.setNumThreads`` (dense's worker init), and the pipelines use OpenCV before matching."""
+              overwrite: bool = False, num_workers: int | None = None) -> tuple[Path, Path]:
+    """:func:`sgformer_hloc.dense.main` with the set-up's conf and hook. Images are decoded by
+    dense's spawned DataLoader workers on runs of 16 pairs or more (``num_workers`` None: the
+    machine's default; 0: in this process)."""
     return dense.main(setup.conf, pairs, image_dir, export_dir=export_dir, features=features,
                       matches=matches, max_kps=max_kps, overwrite=overwrite, matcher=setup.hook,
                       num_workers=num_workers)

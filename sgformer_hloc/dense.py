@@ -234,6 +234,16 @@ class PairDataset(torch.utils.data.Dataset):
                 "scale1": scale1}
 
 
+MIN_PAIRS_FOR_WORKERS = 16
+
+
+def _worker_init(_: int) -> None:
+    """A decoding worker (spawned): one OpenCV and one torch thread, so workers do not
+    oversubscribe the cores the main process computes on."""
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
 def default_num_workers() -> int:
     """DataLoader workers fitted to the machine: one core is left to the main process, at most 8."""
     try:
@@ -819,11 +829,16 @@ def _match_pairs(call: Callable, pairs: list[Pair], image_dir: Path, preprocessi
                  num_workers: int, crash: _Crash, pass_names: bool) -> float:
     """Run the matcher over ``pairs`` and journal the raw results; returns forward seconds."""
     dataset = PairDataset(image_dir, pairs, preprocessing)
-    workers = min(num_workers, len(pairs))
+    # workers pay for their start-up (a fresh interpreter each, about 2-4 s) on longer runs only
+    workers = min(num_workers, len(pairs)) if len(pairs) >= MIN_PAIRS_FOR_WORKERS else 0
+    # "spawn", not fork: a forked worker inherits OpenCV's (and OpenMP's) thread-pool state
+    # without its threads, and its first cv2 call can hang forever once the parent has used that
+    # pool (SIFT, retrieval, resizing before matching). A spawned worker starts clean.
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=None, shuffle=False, num_workers=workers,
-        pin_memory=device.type == "cuda", prefetch_factor=2 if workers else None)
-    # (no cv2.setNumThreads in the workers: after fork it can deadlock on the parent's pool)
+        pin_memory=device.type == "cuda", prefetch_factor=2 if workers else None,
+        multiprocessing_context="spawn" if workers else None,
+        worker_init_fn=_worker_init if workers else None, persistent_workers=False)
     forward = 0.0
     for item in progress(loader, total=len(pairs), unit="pair", smoothing=0.1, desc="dense matching"):
         name0, name1 = pairs[item["index"]]

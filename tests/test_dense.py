@@ -571,3 +571,40 @@ def test_quantization_keeps_keypoints_unbiased(tmp_path):
     assert len(m) > 500
     assert np.all(np.abs(bias) <= 0.05)
     assert np.median(np.linalg.norm(d, axis=1)) < 0.05
+
+
+def test_workers_after_the_parent_used_opencv_threads(scene, tmp_path):
+    """The pipelines use OpenCV's thread pool (SIFT, retrieval, resizing) before dense matching; the
+    decoding workers must not hang on it (spawned, not forked) and give the same files."""
+    code = f"""
+import sys, cv2, numpy as np
+sys.path[:0] = [{str(STUB)!r}, {str(REPO)!r}]
+import dense_testkit as tk, pickle
+from sgformer_hloc import confs, dense
+cv2.setNumThreads(2)
+big = np.random.default_rng(0).integers(0, 255, (3000, 3000), np.uint8)
+for _ in range(3):
+    cv2.resize(big, (1500, 1500)); cv2.GaussianBlur(big, (9, 9), 2)  # the pool is now in use
+scene = pickle.load(open({str(tmp_path / 'scene.pkl')!r}, "rb"))
+from sgformer_hloc import io as hio
+hio.write_pairs({str(tmp_path / 'pairs.txt')!r}, [(a, b) for i, a in enumerate(scene.db) for b in scene.db[i + 1:]])
+dense.MIN_PAIRS_FOR_WORKERS = 1
+dense.main(confs["sgformer_aachen"], {str(tmp_path / 'pairs.txt')!r}, scene.image_dir, {str(tmp_path / 'w')!r},
+           matcher=tk.OracleMatcher(scene), num_workers=2)
+print("done")
+"""
+    import pickle
+
+    with open(tmp_path / "scene.pkl", "wb") as f:
+        pickle.dump(scene, f)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+                       env=tk.subprocess_env())
+    assert r.returncode == 0 and r.stdout.strip().endswith("done"), r.stderr[-2000:]
+    ref = dense.main(aachen(), tmp_path / "pairs.txt", scene.image_dir, tmp_path / "n",
+                     matcher=tk.OracleMatcher(scene), num_workers=0)
+    for a, b in zip(ref, (tmp_path / "w" / ref[0].name, tmp_path / "w" / ref[1].name)):
+        da, db = h5_dump(a), h5_dump(b)
+        assert set(da) == set(db)
+        for key in da:
+            if key != "@attrs":
+                np.testing.assert_array_equal(da[key][1], db[key][1], err_msg=key)
