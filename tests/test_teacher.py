@@ -99,7 +99,9 @@ def test_label_resume_and_dataset(image_folder, tmp_path, one_torch_thread):
     ds = build_subsets({"type": "teacher", "labels": str(out), "img_resize": 160, "swap": 0.0})[0]
     assert len(ds) == len(m["pairs"])
     s = ds.get(0, 0)
-    assert s["image0"].shape[-1] == 160 and s["corr0"].shape == (T.MAX_CORR, 2)
+    assert s["image0"].shape[-2:] == s["image1"].shape[-2:] == (160, 160)  # padded to one square
+    assert s["mask0"][:120].all() and not s["mask0"][120:].any()  # 320x240 -> 160x120 + padding
+    assert s["corr0"].shape == (T.MAX_CORR, 2)
     valid = s["corr0"][:, 0] > -1e4
     assert valid.sum() >= 30 and (s["corr0"][valid] <= 160).all()
     name0, name1 = s["pair_names"]

@@ -12,8 +12,9 @@ Two steps, so that the slow teacher runs once:
    (teacher spec, its weights sha256, settings, every pair's counts, rejected pairs with why).
    Files are written atomically; a rerun skips the pairs already labelled (or rejected).
 2. **Train** (``{type: teacher, labels: LABELS, img_resize: 320}`` in ``data.train``):
-   :class:`TeacherPairs` resizes both images (longest side ``img_resize``, sides floored to ``df``)
-   and returns the correspondences in the resized frame as ``corr0`` / ``corr1`` (``MAX_CORR``
+   :class:`TeacherPairs` resizes both images (longest side ``img_resize``, sides floored to ``df``,
+   zero-padded bottom-right to an ``img_resize`` square with masks, so that the two images of a pair,
+   which may differ in size, give coarse grids of one size, as the model pads them) and returns the correspondences in the resized frame as ``corr0`` / ``corr1`` (``MAX_CORR``
    rows, padded with :data:`sgformer_hloc.train.supervision.INVALID_COORD`), which
    :func:`sgformer_hloc.train.supervision.compute_supervision_coarse` turns into sparse coarse and
    fine ground truth.
@@ -157,7 +158,9 @@ class TeacherPairs(PairDataset):
         self.root = Path(labels)
         manifest = json.loads((self.root / "manifest.json").read_text())
         self.pairs = [(pid, e) for pid, e in sorted(manifest["pairs"].items()) if e["inliers"] >= min_corr]
-        self.img_resize, self.df, self.pad_to, self.swap = img_resize, df, pad_to, swap
+        # both images padded to one square: the network pads a pair to a common size
+        self.img_resize, self.df, self.swap = img_resize, df, swap
+        self.pad_to = img_resize if pad_to is None else pad_to
         self.dataset_name = dataset_name
         self.teacher = manifest["settings"]["teacher"]
 
