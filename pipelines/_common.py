@@ -33,6 +33,7 @@ from tqdm import tqdm
 import sgformer_hloc
 from sgformer_hloc import io as hio
 from sgformer_hloc import matchers
+from sgformer_hloc.errors import DatasetError
 from sgformer_hloc.images import ImageError
 from sgformer_hloc.progress import progress
 
@@ -42,10 +43,6 @@ CACHE_FORMAT = 1
 # Sides of the resized images are floored to the network's multiple: SGFormer pads internally to
 # 16 (its total stride), kornia LoFTR needs 8; SIFT takes immatch's default of 8.
 DFACTOR = {"sgformer": 16, "loftr": 8, "sift": 8}
-
-
-class DatasetError(ValueError):
-    """A dataset folder in the wrong layout (the message names what is missing)."""
 
 
 # =============================================================================================

@@ -14,8 +14,9 @@ noise), ground-truth query poses, and a covisibility pairs list standing in for 
 (``--retrieval vlad`` uses the built-in VLAD retrieval instead).
 
 Each matcher (``--matchers sgformer,sift``: SGFormer and OpenCV SIFT on the same world, pairs and
-aggregation) runs :mod:`pipelines.aachen` (v1.1 path): covisibility db pairs, dense matching,
-known-pose triangulation, query matching, ``estimate_and_refine_absolute_pose``. Outputs in
+aggregation) runs the aachen flow (:func:`sgformer_hloc.aachen.localize`, v1.1 path): covisibility
+db pairs, dense matching, known-pose triangulation, query matching,
+``estimate_and_refine_absolute_pose``. Outputs in
 ``--outputs``: ``world/`` (the rendered dataset), ``<matcher>/`` (hloc files, the triangulated
 model, the submission ``Aachen-v1.1_*.txt`` and its report), ``recall.md`` (the recall table, also
 printed), ``demo_report.json``, ``top_view.png`` (reference model, true and estimated query
@@ -28,21 +29,17 @@ per db image, 3 retrieved db images per query).
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import time
 from pathlib import Path
 
 import sgformer_hloc
+from sgformer_hloc import aachen, jobs, localization, matching, synthetic, viz
 from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
-from sgformer_hloc import synthetic, viz
+from sgformer_hloc.errors import LocalizationError
 from sgformer_hloc.images import read_image
-
-from . import aachen as A
-from . import localize as L
-from .reconstruct import plot_model
 
 logger = logging.getLogger("sgformer_hloc.pipelines.demo")
 
@@ -59,7 +56,7 @@ def render_world(root: Path, num_db: int = 30, num_day: int = 20, num_night: int
                 "image_size": list(image_size), "seed": seed, "db_arc_deg": db_arc_deg,
                 "num_retrieval": num_retrieval, "version": sgformer_hloc.__version__}
     stamp = root / "world.json"
-    paths = {"root": root, "images": root / "images_upright", "model": root / A.V11_MODEL,
+    paths = {"root": root, "images": root / "images_upright", "model": root / aachen.V11_MODEL,
              "ground_truth": root / "queries" / "ground_truth_poses.txt",
              "retrieval_pairs": root / f"pairs-query-covisibility{num_retrieval}.txt"}
     if not overwrite and stamp.is_file() and json.loads(stamp.read_text()) == settings \
@@ -81,9 +78,9 @@ def parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise L.LocalizationError(f"--image-size takes WIDTHxHEIGHT (e.g. 320x240), not {text!r}") from None
+        raise LocalizationError(f"--image-size takes WIDTHxHEIGHT (e.g. 320x240), not {text!r}") from None
     if w < 64 or h < 64:
-        raise L.LocalizationError(f"--image-size {text}: at least 64x64")
+        raise LocalizationError(f"--image-size {text}: at least 64x64")
     return w, h
 
 
@@ -141,25 +138,25 @@ def main(outputs: str | Path = "sgformer_demo", weights: str | Path | None = "de
     """Run the demo; returns ``{"table", "reports", ...}`` (also ``demo_report.json``)."""
     t_start = time.perf_counter()
     outputs = Path(outputs)
-    thresholds = L.parse_thresholds(thresholds)
-    unknown = [m for m in matchers_list if m not in L.MATCHER_NAMES]
+    thresholds = localization.parse_thresholds(thresholds)
+    unknown = [m for m in matchers_list if m not in matching.MATCHER_NAMES]
     if unknown or not matchers_list:
-        raise L.LocalizationError(f"--matchers takes a comma-separated subset of {L.MATCHER_NAMES}, "
-                                  f"not {','.join(matchers_list)!r}")
+        raise LocalizationError(f"--matchers takes a comma-separated subset of {matching.MATCHER_NAMES}, "
+                                f"not {','.join(matchers_list)!r}")
     # fail before rendering when the weights are missing
-    setups = {m: L.matching_setup(m, "sgformer_aachen", weights, preset) for m in matchers_list}
+    setups = {m: matching.matching_setup(m, "sgformer_aachen", weights, preset) for m in matchers_list}
     world = render_world(outputs / "world", num_db, num_day, num_night, image_size, seed, db_arc_deg,
                          overwrite=overwrite)
     reports, evals = {}, {}
     for name, setup in setups.items():
         logger.info("=== %s ===", setup.label)
         query_pairs = world["retrieval_pairs"] if retrieval_method == "covisibility" else None
-        report = A.main(world["root"], outputs / name, version="1.1", num_covis=num_covis,
-                        query_pairs=query_pairs, num_loc=num_loc if query_pairs else None,
-                        retrieval_method="vlad" if retrieval_method == "covisibility" else retrieval_method,
-                        num_retrieved=num_loc, ground_truth=world["ground_truth"],
-                        thresholds=thresholds, seed=seed, fill_failed=fill_failed,
-                        overwrite=overwrite, setup=setup)
+        report = aachen.localize(world["root"], outputs / name, version="1.1", num_covis=num_covis,
+                                 query_pairs=query_pairs, num_loc=num_loc if query_pairs else None,
+                                 retrieval_method="vlad" if retrieval_method == "covisibility" else retrieval_method,
+                                 num_retrieved=num_loc, ground_truth=world["ground_truth"],
+                                 thresholds=thresholds, seed=seed, fill_failed=fill_failed,
+                                 overwrite=overwrite, setup=setup)
         reports[setup.label] = report
         evals[setup.label] = report["evaluation"]
     table = side_by_side(evals, thresholds)
@@ -180,8 +177,8 @@ def main(outputs: str | Path = "sgformer_demo", weights: str | Path | None = "de
         est = M.read_pose_file(r["submission"])
         extra[f"{label} estimates"] = {n: T[:3, :4] for n, T in est.items()}
     ref_model = pycolmap.Reconstruction(first["reference_model"])
-    pictures = {"top_view": plot_model(ref_model, outputs / "top_view.png", extra_cameras=extra,
-                                       title=f"reference model ({first['matcher']}) and queries")}
+    pictures = {"top_view": viz.plot_model(ref_model, outputs / "top_view.png", extra_cameras=extra,
+                                           title=f"reference model ({first['matcher']}) and queries")}
     errors = {}
     for label, ev in evals.items():
         for cond in ("day", "night"):
@@ -206,17 +203,17 @@ def main(outputs: str | Path = "sgformer_demo", weights: str | Path | None = "de
            "reports": {k: {kk: vv for kk, vv in v.items() if kk not in ("queries", "table")}
                        for k, v in reports.items()},
            "pictures": {k: str(v) for k, v in pictures.items()}, "seconds": time.perf_counter() - t_start}
-    hio.write_json_atomic(outputs / "demo_report.json", L._jsonable(out))
+    hio.write_json_atomic(outputs / "demo_report.json", hio.jsonable(out))
     logger.info("Demo done in %.0f s: %s", out["seconds"], outputs / "recall.md")
     return out
 
 
 def cli(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="sgformer-hloc demo", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Without weights: the demo stops with a message naming sgformer_hloc/weights/demo.pt; "
-               "pass --weights PATH, or --preset tiny for random weights (pipeline test only).")
+    """``sgformer-hloc demo``: :func:`main` with the command-line options."""
+    parser = jobs.job_parser(
+        JOB, __doc__, "Without weights: the demo stops with a message naming sgformer_hloc/weights/demo.pt; "
+                      "pass --weights PATH, or --preset tiny for random weights (pipeline test only).",
+        prog="sgformer-hloc demo")
     parser.add_argument("--outputs", type=Path, default=Path("sgformer_demo"),
                         help="output folder (default: ./sgformer_demo)")
     parser.add_argument("--weights", default=None,
@@ -246,13 +243,10 @@ def cli(argv: list[str] | None = None) -> dict:
                         help="write failed queries with the best retrieved db pose")
     parser.add_argument("--seed", type=int, default=0, help="world and RANSAC seed (default: 0)")
     parser.add_argument("--overwrite", action="store_true", help="re-render and recompute everything")
-    parser.add_argument("--verbose", action="store_true", help="debug logging")
-    parser.add_argument("--quiet", action="store_true", help="warnings only")
-    args = parser.parse_args(argv)
-    L.configure_logging(args)
+    jobs.add_logging_arguments(parser)
+    args = jobs.parse_job_args(parser, argv)
 
     def run() -> dict:
-        weights = args.weights if args.weights is not None else (None if args.preset else "demo")
         names = tuple(m.strip() for m in args.matchers.split(",") if m.strip())
         if args.baselines:
             from sgformer_hloc import baselines
@@ -261,12 +255,12 @@ def cli(argv: list[str] | None = None) -> dict:
             if missing:
                 logger.warning("--baselines: %s not installed (%s)", ", ".join(missing), baselines.INSTALL_HINT)
             names += tuple(b for b in baselines.NAMES if b not in names and b not in missing)
-        return main(args.outputs, weights, args.preset, names,
+        return main(args.outputs, args.weights, args.preset, names,
                     args.num_db, args.num_day, args.num_night, parse_size(args.image_size),
                     args.db_arc, args.num_covis, args.num_loc, args.retrieval, args.seed,
                     args.thresholds, args.fill_failed, args.overwrite)
 
-    out = L.run_cli(JOB, run)
+    out = jobs.run_cli(JOB, run)
     print(f"Recall (%) on the rendered town square ({args.outputs}):")
     print(out["table"])
     print()

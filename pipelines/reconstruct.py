@@ -43,7 +43,6 @@ Reruns reuse the matches (per pair) and the mapping result when the inputs did n
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -53,15 +52,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-import PIL.Image  # noqa: F401  (before pycolmap, whose bundled zlib breaks later PNG writes)
-import pycolmap
 
-import sgformer_hloc
-from sgformer_hloc import colmap, retrieval, viz
+import sgformer_hloc  # before pycolmap: the package binds the zlib users first (its __init__)
+import pycolmap
+from sgformer_hloc import colmap, jobs, localization, matching, retrieval, viz
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
-
-from . import localize as L
+from sgformer_hloc.errors import LocalizationError
 
 logger = logging.getLogger("sgformer_hloc.pipelines.reconstruct")
 
@@ -71,7 +68,7 @@ PAIR_STRATEGIES = ("auto", "exhaustive", "sequential", "retrieval")
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "frames.bin", "rigs.bin")
 
 
-class ReconstructionError(L.LocalizationError):
+class ReconstructionError(LocalizationError):
     """Bad SfM inputs, or no model could be reconstructed."""
 
 
@@ -124,7 +121,7 @@ def read_reference_cameras(path: Path) -> dict[str, np.ndarray]:
     (``name k11..k33 r11..r33 t1 t2 t3``; an optional first line with the count)."""
     path = Path(path)
     if path.is_dir():
-        rec = L.load_model(path, "reference model")
+        rec = localization.load_model(path, "reference model")
         return retrieval.reconstruction_poses(rec)
     if not path.is_file():
         raise ReconstructionError(f"Reference cameras not found: {path}")
@@ -149,12 +146,6 @@ def read_reference_cameras(path: Path) -> dict[str, np.ndarray]:
     if not out:
         raise ReconstructionError(f"No cameras in {path}")
     return out
-
-
-def plot_model(rec: pycolmap.Reconstruction, path: Path, **kwargs) -> Path:
-    """:func:`sgformer_hloc.viz.plot_top_view` of a model (its points and registered cameras)."""
-    xyz = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
-    return viz.plot_top_view(xyz, retrieval.reconstruction_poses(rec), path, **kwargs)
 
 
 def _centres(poses: Mapping[str, np.ndarray], names: Sequence[str]) -> np.ndarray:
@@ -471,7 +462,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
          camera_params: str | None = None, reference: str | Path | None = None, rotation_tta: bool = False, seed: int = 0,
          max_attempts: int = 3, num_threads: int = 1, max_kps: int = 8192,
          mapper: Mapping | None = None, overwrite: bool = False, resize_max: int | None = None,
-         setup: L.MatchingSetup | None = None) -> dict:
+         setup: matching.MatchingSetup | None = None) -> dict:
     """SfM of a photo folder; returns the summary dict (also ``summary.json``)."""
     t_start = time.perf_counter()
     image_dir, sfm_dir = Path(images), Path(outputs)
@@ -481,8 +472,8 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
     if matcher == "sift":
         label, setup = "pycolmap-sift", None
     else:
-        setup = setup or L.matching_setup(matcher, conf_name, weights, preset,
-                                          rotation_tta=rotation_tta, resize_max=resize_max)
+        setup = setup or matching.matching_setup(matcher, conf_name, weights, preset,
+                                                 rotation_tta=rotation_tta, resize_max=resize_max)
         label = setup.label
     pair_list, strategy = make_pairs(names, pairs, image_dir, sfm_dir, num_matched, overlap, loop,
                                      exhaustive_max, seed)
@@ -492,9 +483,9 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
 
     database = sfm_dir / "database.db"
     if setup is not None:
-        features, matches = L.run_dense(setup, pairs_path, image_dir, export_dir=sfm_dir,
-                                        max_kps=max_kps, overwrite=overwrite)
-        fingerprint = L._matches_fingerprint(matches)
+        features, matches = matching.run_dense(setup, pairs_path, image_dir, export_dir=sfm_dir,
+                                               max_kps=max_kps, overwrite=overwrite)
+        fingerprint = matching.matches_fingerprint(matches)
     else:
         features = matches = None
         fingerprint = "pycolmap-sift-" + pycolmap.__version__
@@ -534,15 +525,15 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
                "attempts": attempts, "max_attempts": max_attempts, "reused": reused,
                "model": str(sfm_dir), "features": str(features) if features else None,
                "matches": str(matches) if matches else None}
-    if setup is not None and isinstance(setup.hook, L.RotationTTA):
+    if setup is not None and isinstance(setup.hook, matching.RotationTTA):
         summary["rotation_tta"] = {"pairs": setup.hook.calls, "rotated": setup.hook.rotated}
     if ref_cams is not None:
         summary["camera_errors"] = camera_errors(rec, ref_cams)
     summary["seconds"] = time.perf_counter() - t_start
-    picture = plot_model(rec, sfm_dir / "model_top.png",
-                         title=f"{label}: {rec.num_reg_images()}/{len(names)} images, {rec.num_points3D()} points")
+    title = f"{label}: {rec.num_reg_images()}/{len(names)} images, {rec.num_points3D()} points"
+    picture = viz.plot_model(rec, sfm_dir / "model_top.png", title=title)
     summary["picture"] = str(picture)
-    hio.write_json_atomic(summary_path, L._jsonable(summary))
+    hio.write_json_atomic(summary_path, hio.jsonable(summary))
     summary["table"] = summary_markdown(summary)
     (sfm_dir / "summary.md").write_text(summary["table"] + "\n")
     logger.info("Model: %d / %d images registered, %d points, mean track %.2f, reprojection error "
@@ -555,18 +546,17 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
 
 
 def cli(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m pipelines.reconstruct", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Rotated images: --rotation-tta (sgformer) tries image 1 upright and rotated by 180 deg "
-               "per pair; SIFT is rotation invariant. Outputs in OUTPUTS: model .bin files, "
-               "database.db, summary.json/.md, model_top.png, pairs-*.txt, feats_/matches- HDF5.")
+    """``python -m pipelines.reconstruct``: :func:`main` with the command-line options."""
+    parser = jobs.job_parser(
+        JOB, __doc__, "Rotated images: --rotation-tta (sgformer) tries image 1 upright and rotated by 180 deg "
+                      "per pair; SIFT is rotation invariant. Outputs in OUTPUTS: model .bin files, "
+                      "database.db, summary.json/.md, model_top.png, pairs-*.txt, feats_/matches- HDF5.")
     parser.add_argument("--images", type=Path, required=True, help="folder of photos (searched recursively)")
     parser.add_argument("--outputs", type=Path, required=True, help="output folder (the model goes here)")
     parser.add_argument("--image-list", type=Path, default=None,
                         help="text file of image names to use (default: every image in --images)")
     g = parser.add_argument_group("matcher")
-    g.add_argument("--matcher", choices=L.MATCHER_NAMES, default="sgformer",
+    g.add_argument("--matcher", choices=matching.MATCHER_NAMES, default="sgformer",
                    help="sgformer (dense, default), sift (pycolmap SIFT extraction + matching: the "
                         "classical baseline, same pairs), or a pretrained sparse baseline: disk_lg, "
                         "aliked_lg, xfeat, xfeat_lg (optional wheels, README 'Baselines'; their detections "
@@ -605,21 +595,18 @@ def cli(argv: list[str] | None = None) -> dict:
                         help="reference cameras: a COLMAP model folder or a Middlebury *_par.txt; "
                              "camera errors after similarity alignment")
     parser.add_argument("--overwrite", action="store_true", help="recompute matches and the model")
-    parser.add_argument("--verbose", action="store_true", help="debug logging")
-    parser.add_argument("--quiet", action="store_true", help="warnings only")
-    args = parser.parse_args(argv)
-    L.configure_logging(args)
+    jobs.add_logging_arguments(parser)
+    args = jobs.parse_job_args(parser, argv)
 
     def run() -> dict:
-        weights = args.weights if args.weights is not None else (None if args.preset else "demo")
-        return main(args.images, args.outputs, args.matcher, weights, args.preset, args.conf,
+        return main(args.images, args.outputs, args.matcher, args.weights, args.preset, args.conf,
                     args.pairs, args.num_matched, args.overlap, args.loop, args.exhaustive_max,
                     args.image_list, args.camera_mode, args.camera_model, args.camera_params,
                     args.reference,
                     args.rotation_tta, args.seed, args.max_attempts, args.num_threads, args.max_kps,
                     overwrite=args.overwrite, resize_max=args.resize_max)
 
-    summary = L.run_cli(JOB, run)
+    summary = jobs.run_cli(JOB, run)
     print(summary["table"])
     return summary
 

@@ -1,4 +1,5 @@
-"""hloc-compatible HDF5 and pairs-file helpers, plus the crash-safe file primitives of dense matching.
+"""hloc-compatible HDF5 and pairs-file helpers, plus the crash-safe file primitives of dense matching
+and the jobs' reports (:func:`write_json_atomic`; :func:`jsonable` makes a report JSON-safe).
 
 HDF5 layout (exactly hloc's; see ``notes/hloc-interop.md`` section 2):
 
@@ -23,9 +24,11 @@ import hashlib
 import errno
 import json
 import logging
+import math
 import os
 import shlex
 import struct
+import sys
 import zlib
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
@@ -277,6 +280,37 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
     """Write JSON atomically (temp file, fsync, rename)."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=1, ensure_ascii=False), encoding="utf-8")
+
+
+def finite_or_none(x: Any) -> Any:
+    """JSON-safe value: NaN / inf -> None (JSON null), numpy scalars -> Python."""
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def jsonable(obj: Any) -> Any:
+    """A JSON-safe copy of ``obj`` for :func:`write_json_atomic`: dicts (keys as strings), lists and
+    tuples as lists, arrays as lists, paths as strings, poses (``pycolmap.Rigid3d``) as
+    ``{"qvec_wxyz", "tvec"}`` and scalars through :func:`finite_or_none`."""
+    pycolmap = sys.modules.get("pycolmap")  # a Rigid3d only exists once pycolmap is imported
+    if pycolmap is not None and isinstance(obj, pycolmap.Rigid3d):
+        return {"qvec_wxyz": np.asarray(obj.rotation.quat)[[3, 0, 1, 2]].tolist(),
+                "tvec": np.asarray(obj.translation).tolist()}
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, Path):
+        return str(obj)
+    return finite_or_none(obj)
 
 
 class RunLock:

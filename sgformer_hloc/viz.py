@@ -1,8 +1,10 @@
-"""Figures for reports and pipelines: matches, confidence heatmaps, metric curves.
+"""Figures for reports and pipelines: matches, confidence heatmaps, metric curves, models seen from
+above.
 
 Uses matplotlib's object API with the Agg canvas only (no pyplot, no global backend switch), so it
-works headless and from worker processes. Every function writes ``path`` (PNG/PDF/... by suffix)
-when given and returns the :class:`matplotlib.figure.Figure`.
+works headless and from worker processes. Every ``plot_*`` function writes ``path`` (PNG/PDF/... by
+suffix) when given and returns the :class:`matplotlib.figure.Figure` (:func:`plot_top_view` and
+:func:`plot_model`, which draws a ``pycolmap.Reconstruction`` with it: the path).
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import csv
 import logging
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from matplotlib import colormaps
@@ -18,6 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from . import geometry as geo
+from .retrieval import reconstruction_poses
 
 logger = logging.getLogger(__name__)
 
@@ -318,3 +321,10 @@ def plot_top_view(points: np.ndarray, poses: Mapping[str, np.ndarray], path: str
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     return path
+
+
+def plot_model(reconstruction: Any, path: str | Path, **kwargs: Any) -> Path:
+    """:func:`plot_top_view` of a ``pycolmap.Reconstruction``: its 3D points and registered cameras
+    (``kwargs`` go to :func:`plot_top_view`). Moved here from ``pipelines/reconstruct.py``."""
+    xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
+    return plot_top_view(xyz, reconstruction_poses(reconstruction), path, **kwargs)

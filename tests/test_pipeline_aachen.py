@@ -1,5 +1,5 @@
-"""pipelines.aachen and pipelines.localize: rendered town square end to end, the Aachen v1.0 subset,
-NVM conversion, submission validation, bad inputs."""
+"""The aachen and localize jobs (sgformer_hloc.aachen, sgformer_hloc.localization): rendered town
+square end to end, the Aachen v1.0 subset, NVM conversion, submission validation, bad inputs."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import PIL.Image  # noqa: F401  (before pycolmap: see pipelines/localize.py)
+import sgformer_hloc  # noqa: F401  (before pycolmap: the package binds the zlib users first)
 import pycolmap
 import pytest
 
-from sgformer_hloc import matchers, synthetic
+from sgformer_hloc import aachen, localization, matchers, matching, synthetic
+from sgformer_hloc.errors import LocalizationError, SubmissionError
 
 from conftest import load_job
 
@@ -37,8 +38,8 @@ def world(tmp_path_factory):
 def run_world(world, out, matcher="sift", **kw):
     kw.setdefault("num_covis", 7)
     kw.setdefault("num_loc", 5)
-    setup = kw.pop("setup", None) or L.matching_setup(matcher, "sgformer_aachen", kw.pop("weights", "demo"),
-                                                      kw.pop("preset", None))
+    setup = kw.pop("setup", None) or matching.matching_setup(matcher, "sgformer_aachen", kw.pop("weights", "demo"),
+                                                             kw.pop("preset", None))
     return A.main(world["root"], out, query_pairs=world["retrieval_pairs"],
                   ground_truth=world["ground_truth"], setup=setup, **kw)
 
@@ -76,19 +77,19 @@ def test_end_to_end_sift(world, tmp_path):
     filled = run_world(world, out, fill_failed=True)
     assert len(Path(filled["submission"]).read_text().splitlines()) == 6
     assert filled["filled"] == filled["failed"]
-    L.validate_submission(filled["submission"], list(world["gt_poses"]))
-    # pipelines.localize on the triangulated model with its own features / matches (no rebuild)
-    given = L.main(report["reference_model"], world["images"], str(world["root"] / A.QUERY_GLOB),
+    localization.validate_submission(filled["submission"], list(world["gt_poses"]))
+    # the localize job on the triangulated model with its own features / matches (no rebuild)
+    given = L.main(report["reference_model"], world["images"], str(world["root"] / aachen.QUERY_GLOB),
                    out, world["retrieval_pairs"], features=report["reference_features"],
                    matches=report["reference_matches"], num_loc=5, ground_truth=world["ground_truth"],
-                   setup=L.matching_setup("sift"), results_name="given")
+                   setup=matching.matching_setup("sift"), results_name="given")
     assert given["reference"]["given"] and given["num_localized"] == report["num_localized"]
     assert given["evaluation"]["all"]["recall"] == report["evaluation"]["all"]["recall"]
 
 
 def test_localize_cli(world, tmp_path, capsys):
     argv = ["--reference", str(world["model"]), "--images", str(world["images"]),
-            "--queries", str(world["root"] / A.QUERY_GLOB), "--outputs", str(tmp_path), "--matcher", "sift",
+            "--queries", str(world["root"] / aachen.QUERY_GLOB), "--outputs", str(tmp_path), "--matcher", "sift",
             "--num-covis", "7", "--query-pairs", str(world["retrieval_pairs"]), "--num-loc", "5",
             "--ground-truth", str(world["ground_truth"]), "--thresholds", "paper"]
     report = L.cli(argv)
@@ -120,14 +121,14 @@ def test_shipped_weights_localize_day_and_night(tmp_path_factory):
 
 @pytest.mark.skipif(not SUBSET.is_dir(), reason="../shared/data/aachen_subset is absent")
 def test_aachen_v10_subset(tmp_path, caplog):
-    setup = L.matching_setup("sift", resize_max=480)
+    setup = matching.matching_setup("sift", resize_max=480)
     with caplog.at_level(logging.WARNING):
         report = A.main(SUBSET, tmp_path, fill_failed=True, num_covis=2, num_retrieved=2, setup=setup)
     assert report["version"] == "1.0"
     assert any("database_intrinsics.txt" in r.message for r in caplog.records)
-    queries = L.read_queries(SUBSET / "queries" / "day_time_queries_with_intrinsics.txt")
+    queries = localization.read_queries(SUBSET / "queries" / "day_time_queries_with_intrinsics.txt")
     sub = Path(report["submission"])
-    assert L.validate_submission(sub, queries.names) == len(queries.names) == 4
+    assert localization.validate_submission(sub, queries.names) == len(queries.names) == 4
     assert report["num_localized"] + report["num_failed"] == 4
     assert sorted(report["filled"]) == sorted(report["failed"])
     rec = pycolmap.Reconstruction(str(tmp_path / "sfm_nvm"))
@@ -137,10 +138,10 @@ def test_aachen_v10_subset(tmp_path, caplog):
 @pytest.mark.skipif(not SUBSET.is_dir(), reason="../shared/data/aachen_subset is absent")
 def test_nvm_with_two_models(tmp_path, caplog):
     nvm = SUBSET / "3D-models" / "aachen_two_parts.nvm"
-    models = A.read_nvm(nvm)
+    models = aachen.read_nvm(nvm)
     assert [len(m.cameras) for m in models] == [2, 1] and [len(m.points) for m in models] == [3, 2]
     with caplog.at_level(logging.WARNING):
-        rec = A.colmap_from_nvm(nvm, SUBSET / "images_upright", tmp_path)
+        rec = aachen.colmap_from_nvm(nvm, SUBSET / "images_upright", tmp_path)
     assert "keeping the largest" in caplog.text and "db/1135.jpg" in caplog.text
     assert sorted(im.name for im in rec.images.values()) == ["db/1045.jpg", "db/4446.jpg"]
     cam = models[0].cameras[0]
@@ -155,16 +156,17 @@ def test_nvm_with_two_models(tmp_path, caplog):
 def test_validate_submission(tmp_path):
     good = tmp_path / "good.txt"
     good.write_text("a.jpg 1 0 0 0 1 2 3\nb.jpg 0.5 0.5 0.5 0.5 0 0 0\n")
-    assert L.validate_submission(good, ["query/day/x/a.jpg", "query/night/y/b.jpg"]) == 2
+    assert localization.validate_submission(good, ["query/day/x/a.jpg", "query/night/y/b.jpg"]) == 2
     bad = tmp_path / "bad.txt"
     bad.write_text("day/a.jpg 1 0 0 0 1 2 3\na.jpg 2 0 0 0 1 2 3\nc.jpg 1 0 0 0 1 2\nd.jpg 1 0 0 0 nan 0 0\n")
-    with pytest.raises(L.SubmissionError) as err:
-        L.validate_submission(bad, ["query/a.jpg", "query/b.jpg"])
+    with pytest.raises(SubmissionError) as err:
+        localization.validate_submission(bad, ["query/a.jpg", "query/b.jpg"])
     text = str(err.value)
     for part in ("is a path", "norm 2.0", "7 fields", "d.jpg is not a listed query", "non-finite",
                  "1 listed queries have no line: ['b.jpg']"):
         assert part in text, part
-    assert L.validate_submission(good.with_name("good.txt"), ["a.jpg", "b.jpg", "z.jpg"], allow_missing=["z.jpg"]) == 2
+    assert localization.validate_submission(good.with_name("good.txt"), ["a.jpg", "b.jpg", "z.jpg"],
+                                            allow_missing=["z.jpg"]) == 2
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,8 +175,8 @@ def test_validate_submission(tmp_path):
 
 def test_wrong_layout(tmp_path, capsys):
     (tmp_path / "images").mkdir()
-    with pytest.raises(A.AachenLayoutError) as err:
-        A.detect_version(tmp_path)
+    with pytest.raises(aachen.AachenLayoutError) as err:
+        aachen.detect_version(tmp_path)
     assert "images_upright/" in str(err.value) and "aachen_v_1_1" in str(err.value) and "images/" in str(err.value)
     with pytest.raises(SystemExit) as exit_:
         A.cli(["--dataset", str(tmp_path), "--outputs", str(tmp_path / "out"), "--matcher", "sift"])
@@ -188,8 +190,8 @@ def test_query_list_with_missing_images(world, tmp_path):
     (root / "images_upright").symlink_to(world["images"])
     qfile = root / "queries" / "night_time_queries_with_intrinsics.txt"
     qfile.write_text(qfile.read_text() + "query/night/synth_phone/gone.jpg SIMPLE_RADIAL 320 240 280 160 120 0\n")
-    with pytest.raises(L.LocalizationError) as err:
-        A.main(root, tmp_path / "out", setup=L.matching_setup("sift"))
+    with pytest.raises(LocalizationError) as err:
+        A.main(root, tmp_path / "out", setup=matching.matching_setup("sift"))
     assert "gone.jpg" in str(err.value) and str(qfile) in str(err.value)
 
 
@@ -197,8 +199,8 @@ def test_query_list_format_errors(tmp_path):
     q = tmp_path / "q.txt"
     q.write_text("a.jpg SIMPLE_RADIAL 100 100 50 50 50\nb.jpg NOPE 100 100 1 2 3\nc.jpg\n"
                  "d.jpg PINHOLE 100 100 1 1 50 50\nd.jpg PINHOLE 100 100 1 1 50 50\n")
-    with pytest.raises(L.LocalizationError) as err:
-        L.read_queries(q)
+    with pytest.raises(LocalizationError) as err:
+        localization.read_queries(q)
     text = str(err.value)
     assert f"{q}:1: SIMPLE_RADIAL takes 4 parameters, got 3" in text
     assert f"{q}:2: unknown camera model" in text and f"{q}:3:" in text and f"{q}:5: duplicate" in text
@@ -206,26 +208,26 @@ def test_query_list_format_errors(tmp_path):
 
 def test_model_without_registered_images(tmp_path):
     pycolmap.Reconstruction().write(str(tmp_path))
-    with pytest.raises(L.LocalizationError, match="no registered images"):
-        L.load_model(tmp_path)
-    with pytest.raises(L.LocalizationError, match="does not exist"):
-        L.load_model(tmp_path / "nope")
+    with pytest.raises(LocalizationError, match="no registered images"):
+        localization.load_model(tmp_path)
+    with pytest.raises(LocalizationError, match="does not exist"):
+        localization.load_model(tmp_path / "nope")
 
 
 def test_pairs_naming_images_absent_from_model(world, tmp_path):
     pairs = tmp_path / "pairs-query-netvlad5.txt"
     pairs.write_text("query/day/synth_phone/day_0000.jpg db/0001.jpg\n"
                      "query/day/synth_phone/day_0000.jpg db/9999.jpg\n")
-    with pytest.raises(L.LocalizationError) as err:
-        L.main(world["model"], world["images"], str(world["root"] / A.QUERY_GLOB), tmp_path / "out",
-               pairs, setup=L.matching_setup("sift"))
+    with pytest.raises(LocalizationError) as err:
+        L.main(world["model"], world["images"], str(world["root"] / aachen.QUERY_GLOB), tmp_path / "out",
+               pairs, setup=matching.matching_setup("sift"))
     assert str(pairs) in str(err.value) and "db/9999.jpg" in str(err.value)
     assert not (tmp_path / "out" / "feats_matches-sift_aachen.h5").exists()  # nothing was matched
 
 
 def test_missing_demo_weights_message(monkeypatch, tmp_path):
     monkeypatch.setattr(matchers, "DEMO_WEIGHTS", tmp_path / "weights" / "demo.pt")
-    with pytest.raises(L.LocalizationError) as err:
-        L.matching_setup("sgformer")
+    with pytest.raises(LocalizationError) as err:
+        matching.matching_setup("sgformer")
     assert str(tmp_path / "weights" / "demo.pt") in str(err.value)
     assert "--weights PATH" in str(err.value) and "--preset tiny" in str(err.value)

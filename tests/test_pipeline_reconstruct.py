@@ -1,4 +1,4 @@
-"""pipelines.reconstruct: SfM of a photo folder, determinism, camera errors after alignment."""
+"""The reconstruct job (pipelines.reconstruct): SfM of a photo folder, determinism, camera errors after alignment."""
 
 from __future__ import annotations
 
@@ -6,17 +6,16 @@ import json
 from pathlib import Path
 
 import numpy as np
-import PIL.Image  # noqa: F401  (before pycolmap: see pipelines/localize.py)
+import sgformer_hloc  # noqa: F401  (before pycolmap: the package binds the zlib users first)
 import pycolmap
 import pytest
 import torch
 
 from sgformer_hloc import geometry as geo
-from sgformer_hloc import matchers, synthetic
+from sgformer_hloc import matchers, matching, synthetic
 
 from conftest import load_job
 
-L = load_job("localize")
 Rc = load_job("reconstruct")
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -141,7 +140,7 @@ def test_rotation_tta_maps_keypoints_back():
                 return {"keypoints0": k, "keypoints1": k.clone(), "scores": torch.ones(2)}
             return {"keypoints0": torch.zeros((0, 2)), "keypoints1": torch.zeros((0, 2)), "scores": torch.zeros(0)}
 
-    tta = L.RotationTTA(Stub())
+    tta = matching.RotationTTA(Stub())
     img0 = torch.zeros(1, 1, 16, 32)
     img1 = torch.zeros(1, 1, 16, 32)
     img1[..., 0, :] = 1.0  # bright top row: rotated, it is at the bottom

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import h5py
 import numpy as np
-import PIL.Image  # noqa: F401  (before pycolmap: see pipelines/localize.py)
+import sgformer_hloc  # noqa: F401  (before pycolmap: the package binds the zlib users first)
 import pycolmap
 import pytest
 

@@ -1,0 +1,164 @@
+"""The command-line plumbing of the jobs: each ``pipelines/<job>.py`` keeps its own flow in
+``main(...)`` and builds its ``cli(argv)`` from these pieces.
+
+- :func:`job_parser`: the job's parser (``prog``, the first paragraph of the job's docstring as
+  description, a raw epilog);
+- argument groups: :func:`add_matcher_arguments` with :func:`setup_from_args` (the matcher set-up of
+  :func:`sgformer_hloc.matching.matching_setup`) and :func:`add_localization_arguments` with
+  :func:`localization_kwargs` (localize, aachen);
+- :func:`add_logging_arguments` and :func:`parse_job_args`: parse the arguments, then
+  :func:`configure_logging` (``--quiet``: warnings only; ``--verbose``: debug logging, with the
+  tracebacks of input errors);
+- :func:`run_cli`: input errors (:data:`CLI_ERRORS`) become one line on stderr and exit status 1.
+
+Moved here from ``pipelines/localize.py`` (its CLI section).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+from . import confs, dense, matchers, retrieval
+from . import io as hio
+from .errors import DatasetError, SubmissionError
+from .images import ImageError
+from .matching import MATCHER_NAMES, MatchingSetup, matching_setup
+from .model import CheckpointError
+
+logger = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+#: The errors that the hloc jobs (localize, aachen, reconstruct, demo) report in one line.
+CLI_ERRORS: tuple[type[BaseException], ...] = (
+    DatasetError, SubmissionError, matchers.MatcherError, CheckpointError, ImageError,
+    hio.FileLockedError, hio.JournalError, hio.PairsFileError, dense.DenseMatchingError,
+    retrieval.RetrievalError, FileNotFoundError)
+
+
+def job_parser(job: str, doc: str, epilog: str, prog: str | None = None) -> argparse.ArgumentParser:
+    """The parser of a job: ``prog`` (default ``python -m pipelines.<job>``), the first paragraph
+    of ``doc`` (the job module's docstring) as description, ``epilog`` as written."""
+    return argparse.ArgumentParser(prog=prog or f"python -m pipelines.{job}",
+                                   description=doc.split("\n\n")[0],
+                                   formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog)
+
+
+def configure_logging(args: argparse.Namespace) -> None:
+    """Log to stderr: INFO, or WARNING with ``args.quiet``; ``args.verbose`` turns on the package's
+    DEBUG messages (tracebacks of the input errors that :func:`run_cli` reports)."""
+    logging.basicConfig(level=logging.WARNING if getattr(args, "quiet", False) else logging.INFO,
+                        format="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
+    if getattr(args, "verbose", False):
+        logging.getLogger("sgformer_hloc").setLevel(logging.DEBUG)
+
+
+def add_logging_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+                          verbose: str | None = "debug logging", quiet: str = "warnings only") -> None:
+    """``--verbose`` (left out when ``verbose`` is None) and ``--quiet``, with these help texts; read
+    by :func:`configure_logging`."""
+    if verbose is not None:
+        parser.add_argument("--verbose", action="store_true", help=verbose)
+    parser.add_argument("--quiet", action="store_true", help=quiet)
+
+
+def parse_job_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``parser.parse_args(argv)``, then :func:`configure_logging`."""
+    args = parser.parse_args(argv)
+    configure_logging(args)
+    return args
+
+
+def run_cli(job: str, fn: Callable[[], T], errors: tuple[type[BaseException], ...] = CLI_ERRORS) -> T:
+    """``fn()``; an input error (``errors``) becomes one line on stderr and exit status 1
+    (``--verbose`` logs the traceback)."""
+    try:
+        return fn()
+    except errors as err:
+        logger.debug("error", exc_info=True)
+        sys.exit(f"{job}: error: {err}")
+
+
+# =============================================================================================
+# Argument groups
+# =============================================================================================
+def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "sgformer_aachen") -> None:
+    """The ``matcher`` group: ``--matcher --weights --preset --conf --match-threshold
+    --resize-max`` (read back by :func:`setup_from_args`)."""
+    g = parser.add_argument_group("matcher")
+    g.add_argument("--matcher", choices=MATCHER_NAMES, default="sgformer",
+                   help="sgformer (dense SGFormer, default), sift (OpenCV SIFT + mutual ratio test "
+                        "through the same aggregation; the classical baseline), or a pretrained sparse "
+                        "baseline: disk_lg, aliked_lg, xfeat, xfeat_lg (optional wheels, README 'Baselines')")
+    g.add_argument("--weights", default=None,
+                   help="SGFormer checkpoint: 'demo' (the shipped sgformer_hloc/weights/demo.pt, "
+                        "default) or a path")
+    g.add_argument("--preset", choices=["tiny", "outdoor"], default=None,
+                   help="with no --weights: randomly initialised weights of this preset (pipeline "
+                        "tests only; default: the checkpoint's preset)")
+    g.add_argument("--conf", default=default_conf, choices=list(confs.confs),
+                   help=f"dense-matching conf (default: {default_conf})")
+    g.add_argument("--match-threshold", type=float, default=None,
+                   help="SGFormer coarse confidence threshold (default: the conf's 0.2)")
+    g.add_argument("--resize-max", type=int, default=None,
+                   help="longest image side given to the matcher (default: the conf's, 1024)")
+
+
+def setup_from_args(args: argparse.Namespace, rotation_tta: bool = False) -> MatchingSetup:
+    """The :class:`~sgformer_hloc.matching.MatchingSetup` of :func:`add_matcher_arguments`'
+    options (no ``--weights`` and no ``--preset``: the shipped demo weights)."""
+    return matching_setup(args.matcher, args.conf, args.weights, args.preset, args.match_threshold,
+                          rotation_tta=rotation_tta, resize_max=args.resize_max)
+
+
+def add_localization_arguments(parser: argparse.ArgumentParser, query_pairs_default: str =
+                               "the built-in retrieval") -> None:
+    """The ``localization`` group of :func:`sgformer_hloc.localization.localize`'s settings, plus
+    ``--overwrite``, ``--verbose`` and ``--quiet``."""
+    g = parser.add_argument_group("localization")
+    g.add_argument("--num-covis", type=int, default=20,
+                   help="db pairs: top-k covisible images per db image (default: 20)")
+    g.add_argument("--query-pairs", type=Path, default=None,
+                   help="retrieval pairs file 'query db' (e.g. pairs-query-netvlad50.txt); default: "
+                        f"{query_pairs_default}")
+    g.add_argument("--num-loc", type=int, default=None,
+                   help="keep the first k db images per query of --query-pairs (default: all)")
+    g.add_argument("--retrieval", choices=retrieval.METHODS, default="vlad",
+                   help="built-in retrieval: VLAD or bag of words over RootSIFT (default: vlad)")
+    g.add_argument("--num-retrieved", type=int, default=20,
+                   help="built-in retrieval: db images per query (default: 20; aachen: 50)")
+    g.add_argument("--ignore-two-view-tracks", action="store_true",
+                   help="triangulation: drop points seen by only two db images (COLMAP's default; "
+                        "default here: keep them, the poses are known)")
+    g.add_argument("--ransac-thresh", type=float, default=12.0,
+                   help="absolute-pose RANSAC max reprojection error in px (default: 12, hloc)")
+    g.add_argument("--covisibility-clustering", action="store_true",
+                   help="try each covisibility cluster of the retrieved images, keep the pose with "
+                        "most inliers (hloc; default: all retrieved images at once)")
+    g.add_argument("--fill-failed", action="store_true",
+                   help="write the best retrieved db image's pose for failed queries (default: "
+                        "leave them out of the submission; they are listed in the report)")
+    g.add_argument("--seed", type=int, default=0, help="RANSAC / retrieval seed (default: 0)")
+    g.add_argument("--thresholds", default="aachen",
+                   help="recall thresholds: 'aachen' = (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) "
+                        "(default), 'paper' = (0.25, 2), (0.5, 5), (1, 10), or 'M,DEG M,DEG ...'")
+    g.add_argument("--overwrite", action="store_true",
+                   help="recompute matches and the triangulation (default: reuse them)")
+    add_logging_arguments(g, "debug logging (tracebacks of input errors)")
+
+
+def localization_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The keyword arguments of :func:`sgformer_hloc.localization.localize` (and of
+    :func:`sgformer_hloc.aachen.localize`) that :func:`add_localization_arguments` and
+    :func:`add_matcher_arguments` give (``setup``: :func:`setup_from_args`)."""
+    return {"num_covis": args.num_covis, "query_pairs": args.query_pairs, "num_loc": args.num_loc,
+            "retrieval_method": args.retrieval, "num_retrieved": args.num_retrieved,
+            "ransac_thresh": args.ransac_thresh, "covisibility_clustering": args.covisibility_clustering,
+            "fill_failed": args.fill_failed, "thresholds": args.thresholds, "seed": args.seed,
+            "overwrite": args.overwrite, "two_view_tracks": not args.ignore_two_view_tracks,
+            "setup": setup_from_args(args)}
