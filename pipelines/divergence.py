@@ -36,7 +36,6 @@ and centre, and the matches).
 
 from __future__ import annotations
 
-import argparse
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,15 +46,13 @@ import numpy as np
 from matplotlib.patches import Ellipse
 from tqdm import tqdm
 
+from sgformer_hloc import datasets, jobs, viz
 from sgformer_hloc import divergence as D
+from sgformer_hloc import evaluation as E
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
-from sgformer_hloc import viz
+from sgformer_hloc.errors import DatasetError
 from sgformer_hloc.images import read_image, resize_to, resized_size
-
-from . import _common as C
-from . import hpatches as HP
-from . import megadepth as MD
 from sgformer_hloc.progress import progress
 
 logger = logging.getLogger("sgformer_hloc.pipelines.divergence")
@@ -74,28 +71,24 @@ class DivPair:
     path1: Path
     kind: str  # "hpatches" | "megadepth" | "images"
     H: np.ndarray | None = None  # image-0 -> image-1 homography (original pixels)
-    megadepth: MD.PairInfo | None = None
+    megadepth: datasets.PairInfo | None = None
 
 
 # =============================================================================================
 # Inputs
 # =============================================================================================
-def _is_hpatches(root: Path) -> bool:
-    return root.is_dir() and any(d.is_dir() and d.name[:2] in ("i_", "v_") for d in root.iterdir())
-
-
 def collect_pairs(dataset: Path | None = None, pairs: Sequence[str] | None = None, scene_info: Path | None = None,
                   image_dir: Path | None = None, max_pairs: int | None = MAX_PAIRS) -> tuple[list[DivPair], str]:
     """The pairs to analyse and a description of the input."""
     if (dataset is None) == (not pairs):
-        raise C.DatasetError("give either --dataset (HPatches- or MegaDepth-format folder) or --pairs")
+        raise DatasetError("give either --dataset (HPatches- or MegaDepth-format folder) or --pairs")
     out: list[DivPair] = []
     if pairs:
         items = [str(p) for p in pairs]
         if len(items) == 1 and Path(items[0]).suffix.lower() == ".txt":
             pairs_file = Path(items[0])
             if not pairs_file.is_file():
-                raise C.DatasetError(f"pairs file not found: {pairs_file}")
+                raise DatasetError(f"pairs file not found: {pairs_file}")
             base = Path(image_dir) if image_dir else pairs_file.parent
             names = hio.parse_pairs(pairs_file)
             for n0, n1 in names:
@@ -103,35 +96,35 @@ def collect_pairs(dataset: Path | None = None, pairs: Sequence[str] | None = Non
             what = f"pairs file {pairs_file} ({len(names)} pairs)"
         else:
             if len(items) % 2:
-                raise C.DatasetError(f"--pairs needs an even number of image paths (IMG0 IMG1 ...), got {len(items)}")
+                raise DatasetError(f"--pairs needs an even number of image paths (IMG0 IMG1 ...), got {len(items)}")
             for a, b in zip(items[::2], items[1::2]):
                 out.append(DivPair((a, b), Path(a), Path(b), "images"))
             what = f"{len(out)} image pairs"
         missing = [str(p) for d in out for p in (d.path0, d.path1) if not p.is_file()]
         if missing:
-            raise C.DatasetError(f"images not found: {', '.join(missing[:10])}"
-                                 + (f" (and {len(missing) - 10} more)" if len(missing) > 10 else ""))
+            raise DatasetError(f"images not found: {', '.join(missing[:10])}"
+                               + (f" (and {len(missing) - 10} more)" if len(missing) > 10 else ""))
     else:
         dataset = Path(dataset).resolve()
         if not dataset.is_dir():
-            raise C.DatasetError(f"dataset folder not found: {dataset}")
-        if _is_hpatches(dataset) and scene_info is None:
-            for seq in HP.find_sequences(dataset):
-                for k in range(2, HP.NUM_IMAGES + 1):
+            raise DatasetError(f"dataset folder not found: {dataset}")
+        if datasets.is_hpatches(dataset) and scene_info is None:
+            for seq in datasets.find_sequences(dataset):
+                for k in range(2, datasets.HPATCHES_NUM_IMAGES + 1):
                     key = (f"{seq.name}/1.ppm", f"{seq.name}/{k}.ppm")
                     out.append(DivPair(key, dataset / key[0], dataset / key[1], "hpatches",
-                                       H=HP.read_homography(seq / f"H_1_{k}")))
+                                       H=datasets.read_homography(seq / f"H_1_{k}")))
             what = f"HPatches-format folder {dataset}"
         else:
             try:
-                md_pairs, stats = MD.read_pairs(dataset, scene_info)
-            except C.DatasetError as err:
-                raise C.DatasetError(f"{dataset} is neither an HPatches-format folder (i_*/, v_*/ sequences) nor a "
-                                     f"MegaDepth-format one: {err}") from None
+                md_pairs, stats = datasets.read_megadepth_pairs(dataset, scene_info)
+            except DatasetError as err:
+                raise DatasetError(f"{dataset} is neither an HPatches-format folder (i_*/, v_*/ sequences) nor a "
+                                   f"MegaDepth-format one: {err}") from None
             with_images = [p for p in md_pairs if p.has_images]
             if not with_images:
-                raise C.DatasetError(f"none of the {stats['unique_pairs']} pairs listed under {dataset} has its "
-                                     "images there (--dataset must be the data root of the scene_info image_paths)")
+                raise DatasetError(f"none of the {stats['unique_pairs']} pairs listed under {dataset} has its "
+                                   "images there (--dataset must be the data root of the scene_info image_paths)")
             for p in with_images:
                 out.append(DivPair(p.key, p.path0, p.path1, "megadepth", megadepth=p))
             what = (f"MegaDepth-format data {dataset}: {stats['pairs_with_images']} of {stats['unique_pairs']} "
@@ -204,24 +197,24 @@ def tables(per_pair: dict, labels: list[str], names: list[str]) -> str:
             cells = [f"{n}: {name}" if i == 0 else "", "A" if i == 0 else "B"]
             for lbl in labels:
                 ind = per_pair[lbl][name][f"image{i}"]
-                cells += [C.fmt(ind[key], digits) for key, _, digits in cols]
+                cells += [E.fmt(ind[key], digits) for key, _, digits in cols]
             rows.append(cells)
     means = []
     for lbl in labels:
         vals = {key: [per_pair[lbl][nm][f"image{i}"][key] for nm in names for i in (0, 1)] for key, *_ in cols}
         means.append({key: (float(np.nanmean([np.nan if x is None else x for x in v]))
                             if any(x is not None and np.isfinite(x) for x in v) else None) for key, v in vals.items()})
-    rows.append(["mean", "A+B"] + [C.fmt(m[key], digits) for m in means for key, _, digits in cols])
+    rows.append(["mean", "A+B"] + [E.fmt(m[key], digits) for m in means for key, _, digits in cols])
     intro = ("Attention-divergence indicators (layout of the paper's Tables 3, 5, 7: the methods side by side; "
              "A = image 0, B = image 1). HCR: fraction of pixels above T; ea: area of the 1-sigma ellipse "
              "(px² of the original image); 1Sig: weighted fraction of the points inside it; md2c: weighted mean "
              "distance to the centre (px)" + ("; in overlap: weighted fraction of the points inside the region the "
                                                  "other image sees (ground truth)" if has_overlap else "") + ".")
     summary_headers = ["Method"] + [title for _, title, _ in cols] + ["pairs"]
-    summary = [[lbl] + [C.fmt(m[key], digits) for key, _, digits in cols] + [str(len(names))]
+    summary = [[lbl] + [E.fmt(m[key], digits) for key, _, digits in cols] + [str(len(names))]
                for lbl, m in zip(labels, means)]
-    return (intro + "\n\n" + C.markdown_table(headers, rows) + "\n\nMeans over all images:\n\n"
-            + C.markdown_table(summary_headers, summary))
+    return (intro + "\n\n" + E.markdown_table(headers, rows) + "\n\nMeans over all images:\n\n"
+            + E.markdown_table(summary_headers, summary))
 
 
 def _heatmap_panel(image: np.ndarray, heatmap: np.ndarray, ind: dict, title: str):
@@ -259,7 +252,7 @@ def pair_figure(pair: DivPair, runs: list, analysis: dict, path: Path) -> Path:
             ind = res[f"image{i}"]
             hm = D.heatmap_to_image(np.asarray(arrays[f"heatmap{i}"], np.float32), tuple(extra[f"size{i}"]))
             title = (f"{run.method.short_label} {'AB'[i]}: HCR {ind['hcr']:.3f}, ea {ind['ea']:.0f}, "
-                     f"1Sig {C.fmt(ind['one_sigma'], 2)}")
+                     f"1Sig {E.fmt(ind['one_sigma'], 2)}")
             row.append(_heatmap_panel(images[i], hm, ind, title))
         h, w = images[0].shape[:2]
         size0 = resized_size(w, h, FIGURE_SIDE)
@@ -273,7 +266,7 @@ def pair_figure(pair: DivPair, runs: list, analysis: dict, path: Path) -> Path:
                                     np.asarray(arrays["scores"]), title=f"{run.method.short_label}: {len(k0)} matches",
                                     max_matches=500))
         grid.append(row)
-    return C.compose_figures(grid, path)
+    return viz.compose_figures(grid, path)
 
 
 # =============================================================================================
@@ -288,15 +281,15 @@ def main(outputs: str | Path, methods: str | Sequence[str] = "sgformer,sift", da
     """Compute maps (cached per method and pair), indicators, tables and figures; returns the
     results dict plus ``table`` and ``runs``."""
     outputs = Path(outputs)
-    method_list = C.parse_methods(methods)
+    method_list = E.parse_methods(methods)
     for m in method_list:
         if m.name not in ("sgformer", "loftr", "sift"):
-            raise C.DatasetError(f"no confidence map defined for {m.spec}")
+            raise DatasetError(f"no confidence map defined for {m.spec}")
     div_pairs, what = collect_pairs(Path(dataset) if dataset else None, pairs,
                                     Path(scene_info) if scene_info else None,
                                     Path(image_dir) if image_dir else None, max_pairs)
     if not div_pairs:
-        raise C.DatasetError(f"no pair to analyse in {what}")
+        raise DatasetError(f"no pair to analyse in {what}")
     logger.info("Divergence: %s; analysing %d pairs with %d methods", what, len(div_pairs), len(method_list))
     by_key = {p.key: p for p in div_pairs}
     cache_dir = Path(cache_dir) if cache_dir else outputs / "cache"
@@ -318,12 +311,12 @@ def main(outputs: str | Path, methods: str | Sequence[str] = "sgformer,sift", da
 
     runs, infos = [], []
     for method in method_list:
-        settings = {"resize_max": resize_max, "match_threshold": C.method_threshold(method, match_threshold)}
-        run = C.run_method(method, [cache_key[k] for k in keys], JOB, settings, cache_dir, compute,
+        settings = {"resize_max": resize_max, "match_threshold": E.method_threshold(method, match_threshold)}
+        run = E.run_method(method, [cache_key[k] for k in keys], JOB, settings, cache_dir, compute,
                            {"resize_max": resize_max, "match_threshold": match_threshold, "device": device})
         run.records = {k: run.records[cache_key[k]] for k in keys}
         runs.append(run)
-        infos.append(C.method_summary(run, resize_max=resize_max))
+        infos.append(E.method_summary(run, resize_max=resize_max))
 
     names = [f"{k[0]} {k[1]}" for k in keys]
     per_pair = {r.method.label: {} for r in runs}
@@ -337,7 +330,7 @@ def main(outputs: str | Path, methods: str | Sequence[str] = "sgformer,sift", da
     outputs.mkdir(parents=True, exist_ok=True)
     labels = [r.method.label for r in runs]
     md = tables(per_pair, labels, names)
-    C.write_text_atomic(outputs / "results.md", md + "\n")
+    hio.write_text_atomic(outputs / "results.md", md + "\n")
     figures = []
     for n, pair in enumerate(tqdm(div_pairs[:figure_pairs], desc="figures", unit="pair")):
         path = pair_figure(pair, runs, {lbl: per_pair[lbl][names[n]] for lbl in labels},
@@ -355,27 +348,26 @@ def main(outputs: str | Path, methods: str | Sequence[str] = "sgformer,sift", da
                        "distance <= 1 from the centre; md2c = weighted mean distance to the centre",
             "units": {"ea": "px^2 (original image)", "md2c": "px (original image)"}}
     results = {lbl: {"per_pair": per_pair[lbl]} for lbl in labels}
-    path = C.write_results(outputs, JOB, conf, infos, results, pair_names=names, figures=figures)
+    path = E.write_results(outputs, JOB, conf, infos, results, pair_names=names, figures=figures)
     logger.info("Divergence: %d methods x %d pairs (%d computed, %d cached); mean ea %s; wrote %s", len(runs),
                 len(keys), sum(r.computed for r in runs), sum(r.cached for r in runs),
                 ", ".join(f"{lbl} {_mean_ea(per_pair[lbl]):.0f} px²" for lbl in labels), path)
     return {"results": results, "table": md, "results_path": path, "figures": figures,
-            "runs": C.cache_counts(runs)}
+            "runs": E.cache_counts(runs)}
 
 
 def cli(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m pipelines.divergence", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Definitions: see sgformer_hloc/divergence.py. Defaults: T = 0.2, centre threshold 0.8, eps = 0.01, "
-               "confidence-weighted points, longest side 832, at most 10 pairs.")
+    """``python -m pipelines.divergence``: :func:`main` with the command-line options."""
+    parser = jobs.job_parser(
+        JOB, __doc__, "Definitions: see sgformer_hloc/divergence.py. Defaults: T = 0.2, centre threshold 0.8, "
+                      "eps = 0.01, confidence-weighted points, longest side 832, at most 10 pairs.")
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--dataset", type=Path, help="HPatches-format folder or MegaDepth-format data root")
     src.add_argument("--pairs", nargs="+", help="IMG0 IMG1 [IMG0 IMG1 ...], or one pairs file (name0 name1 per line)")
     parser.add_argument("--scene-info", type=Path, default=None, help="MegaDepth index (as in the megadepth job)")
     parser.add_argument("--image-dir", type=Path, default=None,
                         help="folder the names of a pairs file are relative to (default: the file's folder)")
-    C.add_common_arguments(parser)
+    jobs.add_evaluation_arguments(parser)
     parser.add_argument("--max-pairs", type=int, default=MAX_PAIRS,
                         help="analyse at most N pairs (default: 10; 0 = all)")
     parser.add_argument("--resize-max", type=int, default=RESIZE_MAX, help="longest side given to the networks (832)")
@@ -385,12 +377,12 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--eps", type=float, default=D.EPS, help="'non-zero' confidence for the PCA points (0.01)")
     parser.add_argument("--unweighted", action="store_true", help="count points instead of weighting by confidence")
     parser.add_argument("--figure-pairs", type=int, default=3, help="pairs drawn under heatmaps/ (default: 3)")
-    args = parser.parse_args(argv)
-    C.setup_logging(args.quiet)
-    out = C.run_cli(JOB, lambda: main(args.outputs, args.methods, args.dataset, args.pairs, args.scene_info,
-                                      args.image_dir, args.max_pairs or None, args.resize_max, args.match_threshold,
-                                      args.hcr_threshold, args.centre_threshold, args.eps, not args.unweighted,
-                                      args.cache, args.device, args.figure_pairs))
+    args = jobs.parse_job_args(parser, argv)
+    out = jobs.run_cli(JOB, lambda: main(args.outputs, args.methods, args.dataset, args.pairs, args.scene_info,
+                                         args.image_dir, args.max_pairs or None, args.resize_max, args.match_threshold,
+                                         args.hcr_threshold, args.centre_threshold, args.eps, not args.unweighted,
+                                         args.cache, args.device, args.figure_pairs),
+                       jobs.EVALUATION_ERRORS)
     print(out["table"])
     return out
 

@@ -26,7 +26,6 @@ per method, green = within 3 px).
 
 from __future__ import annotations
 
-import argparse
 import functools
 import logging
 from pathlib import Path
@@ -35,24 +34,20 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
+from sgformer_hloc import datasets, jobs, viz
+from sgformer_hloc import evaluation as E
 from sgformer_hloc import geometry as geo
+from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
-from sgformer_hloc import viz
 from sgformer_hloc.images import read_image, resize_to, resized_size
-
-from . import _common as C
 
 logger = logging.getLogger("sgformer_hloc.pipelines.hpatches")
 
 JOB = "hpatches"
 SHORT_SIDE = 480
-NUM_IMAGES = 6
 THRESHOLDS = tuple(range(1, 11))
 TABLE_THRESHOLDS = (1, 3, 5)
 HOMOGRAPHY_RANSAC_PX = 3.0  # inlier threshold of the homography estimation (resized px)
-# D2-Net's list of the sequences with images larger than 1600x1200
-OVERSIZED = ("i_contruction", "i_crownnight", "i_dc", "i_pencils", "i_whitebuilding", "v_artisans",
-             "v_astronautis", "v_talent")
 # SGFormer paper, Table 2 (notes section 1.1): MMA @1/3/5 px; None = not published
 PAPER_ROWS = {
     "SGFormer (paper)": {"overall": (0.65, 0.92, 0.95), "illumination": (0.76, 0.98, 0.98),
@@ -63,49 +58,8 @@ SPLITS = ("overall", "illumination", "viewpoint")
 
 
 # =============================================================================================
-# Dataset
+# Images
 # =============================================================================================
-def find_sequences(root: Path, keep_oversized: bool = False, num_images: int = NUM_IMAGES) -> list[Path]:
-    """Validated sequence folders (sorted); :class:`DatasetError` naming what is missing."""
-    root = Path(root)
-    if not root.is_dir():
-        raise C.DatasetError(f"HPatches folder not found: {root}")
-    seqs = sorted(d for d in root.iterdir() if d.is_dir() and d.name[:2] in ("i_", "v_"))
-    if not seqs:
-        inner = [d for d in root.iterdir() if d.is_dir() and any(s.name[:2] in ("i_", "v_") for s in d.iterdir()
-                                                                     if s.is_dir())]
-        hint = f" (did you mean {inner[0]}?)" if inner else ""
-        raise C.DatasetError(
-            f"{root} holds no HPatches sequence folder: expected i_*/ and v_*/ folders, each with "
-            f"1.ppm..{num_images}.ppm and H_1_2..H_1_{num_images}{hint}")
-    dropped = [s.name for s in seqs if s.name in OVERSIZED]
-    if dropped and not keep_oversized:
-        logger.info("Skipping %d oversized sequences (D2-Net protocol): %s", len(dropped), ", ".join(dropped))
-        seqs = [s for s in seqs if s.name not in OVERSIZED]
-    problems = []
-    for seq in tqdm(seqs, desc="check sequences", unit="seq", leave=False):
-        names = [f"{k}.ppm" for k in range(1, num_images + 1)] + [f"H_1_{k}" for k in range(2, num_images + 1)]
-        missing = [n for n in names if not (seq / n).is_file()]
-        if missing:
-            problems.append(f"{seq.name}: missing {', '.join(missing)}")
-    if problems:
-        more = f" (and {len(problems) - 10} more sequences)" if len(problems) > 10 else ""
-        raise C.DatasetError(f"{root}: incomplete HPatches sequences: " + "; ".join(problems[:10]) + more)
-    if not seqs:
-        raise C.DatasetError(f"{root}: only oversized sequences, all skipped (use --keep-oversized)")
-    return seqs
-
-
-def read_homography(path: Path) -> np.ndarray:
-    try:
-        H = np.loadtxt(path, dtype=np.float64)
-    except ValueError as err:
-        raise C.DatasetError(f"{path}: not a 3x3 homography ({err})") from None
-    if H.shape != (3, 3) or not np.all(np.isfinite(H)):
-        raise C.DatasetError(f"{path}: not a 3x3 homography (shape {H.shape})")
-    return H
-
-
 def load_resized(path: Path, short_side: int, dfactor: int) -> tuple[np.ndarray, np.ndarray]:
     """Gray image resized by the protocol and its scale (w_orig / w_new, h_orig / h_new)."""
     image = read_image(path, grayscale=True)
@@ -151,44 +105,44 @@ def table(results: dict, thresholds: Sequence[float], short_side: int) -> str:
         cells = [label]
         for s in SPLITS:
             vals = res["mma"][s]
-            cells += [C.fmt(vals[i] if vals else None, 2) for i in idx]
+            cells += [E.fmt(vals[i] if vals else None, 2) for i in idx]
         cells += [f"{res['mean_matches']:.0f}", f"{res['num_pairs']['illumination']}/{res['num_pairs']['viewpoint']}"]
         rows.append(cells)
     for label, paper in PAPER_ROWS.items():
         cells = [label]
         for s in SPLITS:
-            cells += [C.fmt(v, 2) for v in paper[s]] if paper[s] else ["-"] * len(TABLE_THRESHOLDS)
+            cells += [E.fmt(v, 2) for v in paper[s]] if paper[s] else ["-"] * len(TABLE_THRESHOLDS)
         rows.append(cells + ["-", "260/280"])
     title = (f"HPatches MMA (Table 2 layout; shorter side {short_side}, sides floored to the network multiple, "
              "thresholds in px of the resized images). Rows marked (paper) are the SGFormer paper's published "
              "numbers, not measured here.")
     h_headers = ["Method"] + [f"{name} @{t}px" for name in ("Overall", "Illum.", "Viewp.") for t in TABLE_THRESHOLDS]
-    h_rows = [[label] + [C.fmt(res["homography_accuracy"][s][f"{t:g}"] if res["homography_accuracy"][s] else None, 2)
+    h_rows = [[label] + [E.fmt(res["homography_accuracy"][s][f"{t:g}"] if res["homography_accuracy"][s] else None, 2)
                          for s in SPLITS for t in TABLE_THRESHOLDS] for label, res in results.items()]
     h_title = (f"Homography estimation accuracy (fraction of pairs with mean corner error <= t px; "
                f"cv2 RANSAC {HOMOGRAPHY_RANSAC_PX:g} px, seeded).")
-    return (title + "\n\n" + C.markdown_table(headers, rows) + "\n\n" + h_title + "\n\n"
-            + C.markdown_table(h_headers, h_rows))
+    return (title + "\n\n" + E.markdown_table(headers, rows) + "\n\n" + h_title + "\n\n"
+            + E.markdown_table(h_headers, h_rows))
 
 
 def _match_figure(runs: list, seqs: list[Path], short_side: int, path: Path) -> Path | None:
     views = [s for s in seqs if s.name.startswith("v_")] or seqs
-    seq = views[0]
-    pair = (f"{seq.name}/1.ppm", f"{seq.name}/{NUM_IMAGES}.ppm")
-    H = read_homography(seq / f"H_1_{NUM_IMAGES}")
+    seq, last = views[0], datasets.HPATCHES_NUM_IMAGES
+    pair = (f"{seq.name}/1.ppm", f"{seq.name}/{last}.ppm")
+    H = datasets.read_homography(seq / f"H_1_{last}")
     panels = []
     for run in runs:
         arrays, extra = run.records[pair]
         im0, _ = load_resized(seq / "1.ppm", short_side, run.method.dfactor)
-        im1, _ = load_resized(seq / f"{NUM_IMAGES}.ppm", short_side, run.method.dfactor)
+        im1, _ = load_resized(seq / f"{last}.ppm", short_side, run.method.dfactor)
         err = M.homography_errors(arrays["keypoints0"], arrays["keypoints1"],
                                   geo.rescale_homography(H, extra["scale0"], extra["scale1"]))
         ok = err <= 3
         share = ok.mean() if len(err) else 0.0
-        title = f"{run.method.short_label} | {seq.name} 1-{NUM_IMAGES} | {len(err)} matches, {share:.0%} <= 3 px"
+        title = f"{run.method.short_label} | {seq.name} 1-{last} | {len(err)} matches, {share:.0%} <= 3 px"
         panels.append([viz.plot_matches(im0, im1, arrays["keypoints0"], arrays["keypoints1"],
-                                        colors=C.correctness_colors(ok), title=title)])
-    return C.compose_figures(panels, path)
+                                        colors=viz.correctness_colors(ok), title=title)])
+    return viz.compose_figures(panels, path)
 
 
 # =============================================================================================
@@ -205,16 +159,16 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
     for t in TABLE_THRESHOLDS:
         if t not in thresholds:
             raise ValueError(f"thresholds must include {TABLE_THRESHOLDS}")
-    method_list = C.parse_methods(methods)
-    seqs = find_sequences(dataset, keep_oversized)
+    method_list = E.parse_methods(methods)
+    seqs = datasets.find_sequences(dataset, keep_oversized)
     if max_sequences:
         seqs = seqs[:max_sequences]
     pairs, homographies = [], {}
     for seq in seqs:
-        for k in range(2, NUM_IMAGES + 1):
+        for k in range(2, datasets.HPATCHES_NUM_IMAGES + 1):
             pair = (f"{seq.name}/1.ppm", f"{seq.name}/{k}.ppm")
             pairs.append(pair)
-            homographies[pair] = read_homography(seq / f"H_1_{k}")
+            homographies[pair] = datasets.read_homography(seq / f"H_1_{k}")
     logger.info("HPatches: %d sequences (%d i_, %d v_), %d pairs, %d methods", len(seqs),
                 sum(s.name.startswith("i_") for s in seqs), sum(s.name.startswith("v_") for s in seqs),
                 len(pairs), len(method_list))
@@ -223,7 +177,7 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
     runs, results, infos = [], {}, []
     for method in method_list:
         settings = {"short_side": short_side, "dfactor": method.dfactor,
-                    "match_threshold": C.method_threshold(method, match_threshold), "dataset": str(dataset)}
+                    "match_threshold": E.method_threshold(method, match_threshold), "dataset": str(dataset)}
 
         @functools.lru_cache(maxsize=2)  # image 1 of a sequence serves its 5 pairs
         def load(name, dfactor=method.dfactor):
@@ -236,22 +190,22 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
                     {"scale0": s0.tolist(), "scale1": s1.tolist(), "size0": [im0.shape[1], im0.shape[0]],
                      "size1": [im1.shape[1], im1.shape[0]]})
 
-        run = C.run_method(method, pairs, JOB, settings, cache_dir, compute,
+        run = E.run_method(method, pairs, JOB, settings, cache_dir, compute,
                            {"resize_max": None, "match_threshold": match_threshold, "device": device})
         runs.append(run)
         results[method.label] = evaluate_pairs(run.records, homographies, thresholds)
-        infos.append(C.method_summary(run, short_side=short_side, dfactor=method.dfactor))
+        infos.append(E.method_summary(run, short_side=short_side, dfactor=method.dfactor))
 
     outputs.mkdir(parents=True, exist_ok=True)
     md = table(results, thresholds, short_side)
-    C.write_text_atomic(outputs / "results.md", md + "\n")
-    legend = C.legend_labels(method_list)
+    hio.write_text_atomic(outputs / "results.md", md + "\n")
+    legend = E.legend_labels(method_list)
     viz.plot_mma(thresholds, {legend[lbl]: r["mma"]["overall"] for lbl, r in results.items()}, outputs / "mma.png",
                  title=f"HPatches MMA (overall, {len(pairs)} pairs)")
     split_figs = [viz.plot_mma(thresholds, {legend[lbl]: r["mma"][s] for lbl, r in results.items() if r["mma"][s]},
                                title=f"HPatches MMA ({s})") for s in SPLITS
                   if any(r["mma"][s] for r in results.values())]
-    C.compose_figures([split_figs], outputs / "mma_splits.png")
+    viz.compose_figures([split_figs], outputs / "mma_splits.png")
     figures = ["mma.png", "mma_splits.png"]
     if _match_figure(runs, seqs, short_side, outputs / "matches.png"):
         figures.append("matches.png")
@@ -260,32 +214,31 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
             "max_sequences": max_sequences, "sequences": [s.name for s in seqs], "num_pairs": len(pairs),
             "resize": "shorter side -> short_side (never upscaled, rounded), sides floored to dfactor; "
                       "GT H' = S2^-1 H S1", "no_match_score": 0.0}
-    path = C.write_results(outputs, JOB, conf, infos, results, paper=PAPER_ROWS, figures=figures)
+    path = E.write_results(outputs, JOB, conf, infos, results, paper=PAPER_ROWS, figures=figures)
     summary = ", ".join(f"{lbl} MMA@1/3/5 " + "/".join(f"{r['mma']['overall'][thresholds.index(t)]:.2f}"
                                                        for t in TABLE_THRESHOLDS) for lbl, r in results.items())
     logger.info("HPatches: %d methods x %d pairs (%d computed, %d cached): %s; wrote %s", len(runs), len(pairs),
                 sum(r.computed for r in runs), sum(r.cached for r in runs), summary, path)
-    return {"results": results, "table": md, "runs": C.cache_counts(runs), "results_path": path}
+    return {"results": results, "table": md, "runs": E.cache_counts(runs), "results_path": path}
 
 
 def cli(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m pipelines.hpatches", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Resizing: shorter side 480 (never upscaled), sides floored to 16 for sgformer, 8 for loftr and "
-               "sift; ground truth H' = S2^-1 H S1. Pairs without matches score 0.")
+    """``python -m pipelines.hpatches``: :func:`main` with the command-line options."""
+    parser = jobs.job_parser(
+        JOB, __doc__, "Resizing: shorter side 480 (never upscaled), sides floored to 16 for sgformer, 8 for loftr "
+                      "and sift; ground truth H' = S2^-1 H S1. Pairs without matches score 0.")
     parser.add_argument("--dataset", type=Path, required=True,
                         help="HPatches-sequences-release folder (i_*/ and v_*/ with 1..6.ppm and H_1_k)")
-    C.add_common_arguments(parser)
+    jobs.add_evaluation_arguments(parser)
     parser.add_argument("--short-side", type=int, default=SHORT_SIDE, help="shorter image side (default: 480)")
     parser.add_argument("--keep-oversized", action="store_true",
                         help="keep the 8 sequences D2-Net drops (> 1600x1200); default: skip them")
     parser.add_argument("--max-sequences", type=int, default=None, help="only the first N sequences (default: all)")
-    args = parser.parse_args(argv)
-    C.setup_logging(args.quiet)
-    out = C.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.short_side,
-                                      keep_oversized=args.keep_oversized, match_threshold=args.match_threshold,
-                                      cache_dir=args.cache, device=args.device, max_sequences=args.max_sequences))
+    args = jobs.parse_job_args(parser, argv)
+    out = jobs.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.short_side,
+                                         keep_oversized=args.keep_oversized, match_threshold=args.match_threshold,
+                                         cache_dir=args.cache, device=args.device, max_sequences=args.max_sequences),
+                       jobs.EVALUATION_ERRORS)
     print(out["table"])
     return out
 

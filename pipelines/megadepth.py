@@ -40,34 +40,29 @@ epipolar error is below 5e-4, annotated with the rotation and translation errors
 
 from __future__ import annotations
 
-import argparse
 import logging
-import pickle
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from tqdm import tqdm
 
+from sgformer_hloc import datasets, jobs, viz
+from sgformer_hloc import evaluation as E
 from sgformer_hloc import geometry as geo
+from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
-from sgformer_hloc import viz
+from sgformer_hloc.errors import DatasetError
 from sgformer_hloc.images import read_image, resize_to, resized_size
-
-from . import _common as C
 from sgformer_hloc.progress import progress
 
 logger = logging.getLogger("sgformer_hloc.pipelines.megadepth")
 
 JOB = "megadepth"
-LIST_NAME = "megadepth_test_1500.txt"
 RESIZE_MAX = 832
 RANSAC_THRESH = 0.5
 RANSAC_CONF = 0.99999
 AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 FIGURE_SIDE = 640
-SCENE_INFO_KEYS = ("image_paths", "intrinsics", "poses", "pair_infos")
 # SGFormer paper, Table 6 (notes section 1.1): AUC in percent
 PAPER_ROWS = {
     "SGFormer (paper)": {"auc": (52.2, 68.9, 81.0), "acc": 0.982, "mre": 1.433e-4, "var": 2.278e-5},
@@ -76,142 +71,9 @@ PAPER_ROWS = {
 
 
 # =============================================================================================
-# Dataset
-# =============================================================================================
-@dataclass
-class PairInfo:
-    scene: str
-    key: tuple[str, str]  # image_paths entries, the cache key
-    path0: Path | None  # None = image missing
-    path1: Path | None
-    K0: np.ndarray
-    K1: np.ndarray
-    T_0to1: np.ndarray
-    overlap: float
-    depth0: Path | None = None  # depth h5 files when present (used by the divergence job)
-    depth1: Path | None = None
-
-    @property
-    def has_images(self) -> bool:
-        return self.path0 is not None and self.path1 is not None
-
-
-def load_scene_info(path: Path) -> dict:
-    """A LoFTR scene_info (pickled dict or npz archive) as a dict; errors name the missing keys."""
-    try:
-        data = np.load(path, allow_pickle=True)
-    except (OSError, ValueError, pickle.UnpicklingError) as err:
-        raise C.DatasetError(f"{path}: not a scene_info file ({err})") from None
-    if hasattr(data, "files"):
-        data = {k: data[k] for k in data.files}
-    if not isinstance(data, dict):
-        raise C.DatasetError(f"{path}: not a scene_info file (a {type(data).__name__}, expected a dict)")
-    missing = [k for k in SCENE_INFO_KEYS if k not in data]
-    if missing:
-        raise C.DatasetError(f"{path}: scene_info lacks {', '.join(missing)} (has {', '.join(sorted(data))})")
-    return data
-
-
-_SKIP_DIRS = {"Undistorted_SfM", "phoenix", "depth_undistorted", "images"}
-
-
-def find_scene_info(dataset: Path, scene_info: Path | None = None) -> list[Path]:
-    """The scene_info npz files to evaluate (see the module docstring)."""
-    def from_list(path: Path) -> list[Path]:
-        stems = [s.strip() for s in path.read_text().split() if s.strip()]
-        files = [path.parent / (s if s.endswith(".npz") else f"{s}.npz") for s in stems]
-        missing = [f.name for f in files if not f.is_file()]
-        if missing:
-            raise C.DatasetError(f"{path} lists scene_info files missing from {path.parent}: {', '.join(missing)}")
-        if not files:
-            raise C.DatasetError(f"{path} lists no scene_info file")
-        return files
-
-    def from_dir(folder: Path) -> list[Path] | None:
-        if (folder / LIST_NAME).is_file():
-            return from_list(folder / LIST_NAME)
-        files = sorted(folder.glob("*.npz"))
-        return files or None
-
-    if scene_info is not None:
-        scene_info = Path(scene_info)
-        if scene_info.is_file():
-            return from_list(scene_info) if scene_info.suffix == ".txt" else [scene_info]
-        if scene_info.is_dir():
-            files = from_dir(scene_info)
-            if files:
-                return files
-            raise C.DatasetError(f"{scene_info} holds neither {LIST_NAME} nor any *.npz scene_info file")
-        raise C.DatasetError(f"scene_info not found: {scene_info}")
-    if not dataset.is_dir():
-        raise C.DatasetError(f"MegaDepth data root not found: {dataset}")
-    if (dataset / LIST_NAME).is_file():
-        return from_list(dataset / LIST_NAME)
-    subdirs = sorted(d for d in dataset.iterdir() if d.is_dir() and d.name not in _SKIP_DIRS)
-    for sub in subdirs:
-        if (sub / LIST_NAME).is_file():
-            return from_list(sub / LIST_NAME)
-    for folder in [dataset] + subdirs:
-        files = sorted(folder.glob("*.npz"))
-        if files:
-            return files
-    raise C.DatasetError(
-        f"{dataset}: no MegaDepth index found: expected {LIST_NAME} (with the scene_info npz files beside it) "
-        f"in {dataset} or one of its sub-folders, or *.npz scene_info files there; or pass --scene-info")
-
-
-def read_pairs(dataset: str | Path, scene_info: str | Path | None = None) -> tuple[list[PairInfo], dict]:
-    """Every listed pair (deduplicated) with its calibration, and counts.
-
-    Returns ``(pairs, stats)``; ``pairs[i].has_images`` tells whether both images exist.
-    """
-    dataset = Path(dataset)
-    files = find_scene_info(dataset, scene_info)
-    pairs, seen, incomplete = [], set(), 0
-    listed = 0
-    for path in tqdm(files, desc="read scene_info", unit="file", leave=False):
-        info = load_scene_info(path)
-        scene = path.stem
-        roots = [dataset, path.parent]
-        exists: dict[str, Path | None] = {}
-
-        def locate(rel: str) -> Path | None:
-            if rel not in exists:
-                exists[rel] = next((r / rel for r in roots if (r / rel).is_file()), None)
-            return exists[rel]
-
-        for entry in info["pair_infos"]:
-            listed += 1
-            idx = np.asarray(entry[0]).astype(int).ravel()
-            i0, i1 = int(idx[0]), int(idx[1])
-            p0, p1 = info["image_paths"][i0], info["image_paths"][i1]
-            K0, K1 = info["intrinsics"][i0], info["intrinsics"][i1]
-            T0, T1 = info["poses"][i0], info["poses"][i1]
-            if any(v is None for v in (p0, p1, K0, K1, T0, T1)):
-                incomplete += 1
-                continue
-            key = (str(p0), str(p1))
-            if key in seen:
-                continue
-            seen.add(key)
-            depths = info.get("depth_paths")
-            d0, d1 = (locate(str(depths[i])) if depths is not None and depths[i] is not None else None
-                      for i in (i0, i1))
-            pairs.append(PairInfo(scene, key, locate(str(p0)), locate(str(p1)), np.asarray(K0, np.float64),
-                                  np.asarray(K1, np.float64),
-                                  geo.relative_pose(np.asarray(T0, np.float64), np.asarray(T1, np.float64)),
-                                  float(entry[1]), d0, d1))
-    stats = {"scene_info_files": [str(f) for f in files], "listed_pairs": listed, "unique_pairs": len(pairs),
-             "pairs_with_images": sum(p.has_images for p in pairs),
-             "pairs_missing_images": sum(not p.has_images for p in pairs),
-             "pairs_without_calibration": incomplete, "scenes": sorted({p.scene for p in pairs})}
-    return pairs, stats
-
-
-# =============================================================================================
 # Evaluation
 # =============================================================================================
-def evaluate_pair(arrays: dict, pair: PairInfo, ransac_thresh: float = RANSAC_THRESH,
+def evaluate_pair(arrays: dict, pair: datasets.PairInfo, ransac_thresh: float = RANSAC_THRESH,
                   ransac_conf: float = RANSAC_CONF) -> dict:
     k0 = np.asarray(arrays["keypoints0"], np.float64) + geo.HLOC_TO_COLMAP
     k1 = np.asarray(arrays["keypoints1"], np.float64) + geo.HLOC_TO_COLMAP
@@ -246,19 +108,19 @@ def table(results: dict, stats: dict, resize_max: int) -> str:
     headers = ["Method", "AUC@5°", "AUC@10°", "AUC@20°", "Acc", "MRE", "Var", "matches/pair", "pairs"]
     rows = []
     for label, r in results.items():
-        rows.append([label] + [C.fmt(r["auc"][f"{t:g}"], 1) for t in AUC_THRESHOLDS]
-                    + [C.fmt(r["acc"], 3), C.fmt(r["mre"], 3, True), C.fmt(r["var"], 3, True),
+        rows.append([label] + [E.fmt(r["auc"][f"{t:g}"], 1) for t in AUC_THRESHOLDS]
+                    + [E.fmt(r["acc"], 3), E.fmt(r["mre"], 3, True), E.fmt(r["var"], 3, True),
                        f"{r['mean_matches']:.0f}", str(r["num_pairs"])])
     for label, p in PAPER_ROWS.items():
-        rows.append([label] + [C.fmt(v, 1) for v in p["auc"]]
-                    + [C.fmt(p["acc"], 3), C.fmt(p["mre"], 3, True), C.fmt(p["var"], 3, True), "-", "1500"])
+        rows.append([label] + [E.fmt(v, 1) for v in p["auc"]]
+                    + [E.fmt(p["acc"], 3), E.fmt(p["mre"], 3, True), E.fmt(p["var"], 3, True), "-", "1500"])
     title = (f"MegaDepth relative pose (Table 6 layout; longest side {resize_max}; AUC of max(R, t) error in %, "
              "Acc = epipolar precision at 5e-4, MRE = mean squared symmetric epipolar distance in normalised "
              "coordinates (dimensionless), Var = its variance over pairs). "
              f"Evaluated {stats['pairs_with_images']} of {stats['unique_pairs']} listed pairs "
              f"({stats['pairs_missing_images']} skipped: images missing). Rows marked (paper) are the SGFormer "
              "paper's published numbers, not measured here.")
-    return title + "\n\n" + C.markdown_table(headers, rows)
+    return title + "\n\n" + E.markdown_table(headers, rows)
 
 
 def _figure_image(path: Path, side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -268,7 +130,8 @@ def _figure_image(path: Path, side: int) -> tuple[np.ndarray, np.ndarray]:
     return resize_to(image, size), np.array([w / size[0], h / size[1]])
 
 
-def match_figure(runs: list, evaluations: dict, pairs: list[PairInfo], path: Path, num_pairs: int = 3) -> Path | None:
+def match_figure(runs: list, evaluations: dict, pairs: list[datasets.PairInfo], path: Path,
+                 num_pairs: int = 3) -> Path | None:
     """Fig. 11-like: rows = chosen pairs (evenly spread over the evaluated list), columns = the
     first two methods."""
     if not pairs or num_pairs <= 0:
@@ -284,12 +147,12 @@ def match_figure(runs: list, evaluations: dict, pairs: list[PairInfo], path: Pat
             ev = evaluations[run.method.label][pair.key]
             k0 = (np.asarray(arrays["keypoints0"], np.float64) + 0.5) / s0 - 0.5
             k1 = (np.asarray(arrays["keypoints1"], np.float64) + 0.5) / s1 - 0.5
-            colors = C.correctness_colors(ev["epi_errs"] < M.EPIPOLAR_THRESHOLD)
+            colors = viz.correctness_colors(ev["epi_errs"] < M.EPIPOLAR_THRESHOLD)
             title = (f"{run.method.short_label} | {Path(pair.key[0]).stem[:14]}-{Path(pair.key[1]).stem[:14]} | "
                      f"{ev['num_matches']} matches | ΔR {ev['R_err']:.1f}°  Δt {ev['t_err']:.1f}°")
             row.append(viz.plot_matches(im0, im1, k0, k1, colors=colors, title=title, max_matches=1000))
         grid.append(row)
-    return C.compose_figures(grid, path)
+    return viz.compose_figures(grid, path)
 
 
 # =============================================================================================
@@ -303,13 +166,13 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
     ``outputs/results.json``) plus ``table``, ``stats`` (listed / evaluated / skipped pairs) and
     ``runs`` (per-method cache counts)."""
     dataset, outputs = Path(dataset).resolve(), Path(outputs)
-    method_list = C.parse_methods(methods)
-    all_pairs, stats = read_pairs(dataset, scene_info)
+    method_list = E.parse_methods(methods)
+    all_pairs, stats = datasets.read_megadepth_pairs(dataset, scene_info)
     pairs = [p for p in all_pairs if p.has_images]
     if not pairs:
         example = next((p for p in all_pairs), None)
         hint = (f" (e.g. {dataset / example.key[0]} does not exist)" if example else "")
-        raise C.DatasetError(
+        raise DatasetError(
             f"none of the {stats['unique_pairs']} listed pairs ({stats['listed_pairs']} entries in "
             f"{len(stats['scene_info_files'])} scene_info files) has its images under {dataset}{hint}: --dataset "
             "must be the data root that the scene_info image_paths are relative to")
@@ -329,9 +192,9 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
 
     runs, results, infos, evaluations = [], {}, [], {}
     for method in method_list:
-        settings = {"resize_max": resize_max, "match_threshold": C.method_threshold(method, match_threshold),
+        settings = {"resize_max": resize_max, "match_threshold": E.method_threshold(method, match_threshold),
                     "dataset": str(dataset)}
-        run = C.run_method(method, [p.key for p in pairs], JOB, settings, cache_dir, compute,
+        run = E.run_method(method, [p.key for p in pairs], JOB, settings, cache_dir, compute,
                            {"resize_max": resize_max, "match_threshold": match_threshold, "device": device})
         runs.append(run)
         ev = {key: evaluate_pair(arrays, by_key[key], ransac_thresh)
@@ -340,12 +203,12 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
         res = aggregate(ev)
         res["per_pair"] = {f"{k[0]} {k[1]}": {kk: v for kk, v in r.items() if kk != "epi_errs"} for k, r in ev.items()}
         results[method.label] = res
-        infos.append(C.method_summary(run, resize_max=resize_max))
+        infos.append(E.method_summary(run, resize_max=resize_max))
 
     outputs.mkdir(parents=True, exist_ok=True)
     md = table(results, stats, resize_max)
-    C.write_text_atomic(outputs / "results.md", md + "\n")
-    legend = C.legend_labels(method_list)
+    hio.write_text_atomic(outputs / "results.md", md + "\n")
+    legend = E.legend_labels(method_list)
     viz.plot_cumulative_errors({legend[lbl]: [r["pose_error"] for r in ev.values()] for lbl, ev in evaluations.items()},
                                outputs / "pose_error_curve.png", max_error=max(AUC_THRESHOLDS),
                                title=f"MegaDepth pose error ({len(pairs)} pairs)")
@@ -357,41 +220,42 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
             "ransac_conf": RANSAC_CONF, "epipolar_threshold": M.EPIPOLAR_THRESHOLD, "max_pairs": max_pairs,
             "padding": "SGFormer pads bottom-right to a multiple of 16 with masks (LoFTR: 832x832 square with masks)",
             "keypoint_frame": "hloc + 0.5 = COLMAP frame of K", "mre_unit": "normalised image coordinates squared"}
-    path = C.write_results(outputs, JOB, conf, infos, results, dataset_stats=stats, paper=PAPER_ROWS, figures=figures)
+    path = E.write_results(outputs, JOB, conf, infos, results, dataset_stats=stats, paper=PAPER_ROWS, figures=figures)
     summary = ", ".join(f"{lbl} AUC@5/10/20 " + "/".join(f"{r['auc'][f'{t:g}']:.1f}" for t in AUC_THRESHOLDS)
                         for lbl, r in results.items())
     logger.info("MegaDepth: %d methods x %d pairs (%d computed, %d cached; %d listed pairs skipped for missing "
                 "images): %s; wrote %s", len(runs), len(pairs), sum(r.computed for r in runs),
                 sum(r.cached for r in runs), stats["pairs_missing_images"], summary, path)
     return {"results": results, "table": md, "stats": stats, "results_path": path,
-            "runs": C.cache_counts(runs)}
+            "runs": E.cache_counts(runs)}
 
 
 def cli(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        prog="python -m pipelines.megadepth", description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Longest side 832 (never upscaled); SGFormer pads internally to a multiple of 16 with masks. "
-               "Pose by LoFTR's protocol (RANSAC 0.5 px / mean focal, conf 0.99999); AUC@5/10/20 of max(R, t) "
-               "error; Acc = epipolar precision at 5e-4; MRE = mean squared symmetric epipolar distance in "
-               "normalised coordinates per pair, averaged over pairs; Var = its variance over pairs.")
+    """``python -m pipelines.megadepth``: :func:`main` with the command-line options."""
+    parser = jobs.job_parser(
+        JOB, __doc__, "Longest side 832 (never upscaled); SGFormer pads internally to a multiple of 16 with "
+                      "masks. Pose by LoFTR's protocol (RANSAC 0.5 px / mean focal, conf 0.99999); AUC@5/10/20 "
+                      "of max(R, t) error; Acc = epipolar precision at 5e-4; MRE = mean squared symmetric "
+                      "epipolar distance in normalised coordinates per pair, averaged over pairs; Var = its "
+                      "variance over pairs.")
     parser.add_argument("--dataset", type=Path, required=True,
                         help="MegaDepth data root (image_paths of the scene_info files are relative to it)")
     parser.add_argument("--scene-info", type=Path, default=None,
-                        help=f"{LIST_NAME}, a folder of scene_info npz files, or one npz (default: look for "
-                             f"{LIST_NAME} in DATASET and its sub-folders, then *.npz there)")
-    C.add_common_arguments(parser)
+                        help=f"{datasets.MEGADEPTH_LIST_NAME}, a folder of scene_info npz files, or one npz "
+                             f"(default: look for {datasets.MEGADEPTH_LIST_NAME} in DATASET and its "
+                             "sub-folders, then *.npz there)")
+    jobs.add_evaluation_arguments(parser)
     parser.add_argument("--resize-max", type=int, default=RESIZE_MAX, help="longest image side (default: 832)")
     parser.add_argument("--ransac-thresh", type=float, default=RANSAC_THRESH,
                         help="RANSAC threshold in pixels, divided by the mean focal (default: 0.5)")
     parser.add_argument("--max-pairs", type=int, default=None, help="only the first N pairs with images (default: all)")
     parser.add_argument("--figure-pairs", type=int, default=3,
                         help="pairs drawn in matches.png, evenly spread over the evaluated ones (default: 3)")
-    args = parser.parse_args(argv)
-    C.setup_logging(args.quiet)
-    out = C.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.scene_info, args.resize_max,
-                                      args.match_threshold, args.ransac_thresh, args.cache, args.device,
-                                      args.max_pairs, args.figure_pairs))
+    args = jobs.parse_job_args(parser, argv)
+    out = jobs.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.scene_info, args.resize_max,
+                                         args.match_threshold, args.ransac_thresh, args.cache, args.device,
+                                         args.max_pairs, args.figure_pairs),
+                       jobs.EVALUATION_ERRORS)
     print(out["table"])
     return out
 

@@ -1,5 +1,6 @@
 """hloc-compatible HDF5 and pairs-file helpers, plus the crash-safe file primitives of dense matching
-and the jobs' reports (:func:`write_json_atomic`; :func:`jsonable` makes a report JSON-safe).
+and the jobs' reports (:func:`write_json_atomic`, :func:`write_text_atomic`; :func:`jsonable`
+makes a report JSON-safe).
 
 HDF5 layout (exactly hloc's; see ``notes/hloc-interop.md`` section 2):
 
@@ -280,6 +281,13 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
     """Write JSON atomically (temp file, fsync, rename)."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=1, ensure_ascii=False), encoding="utf-8")
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write a text file atomically (temp file, fsync, rename); returns ``path``."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return path
 
 
 def finite_or_none(x: Any) -> Any:

@@ -3,15 +3,20 @@
 
 - :func:`job_parser`: the job's parser (``prog``, the first paragraph of the job's docstring as
   description, a raw epilog);
-- argument groups: :func:`add_matcher_arguments` with :func:`setup_from_args` (the matcher set-up of
+- argument groups: :func:`add_evaluation_arguments` (hpatches, megadepth, divergence),
+  :func:`add_matcher_arguments` with :func:`setup_from_args` (the matcher set-up of
   :func:`sgformer_hloc.matching.matching_setup`) and :func:`add_localization_arguments` with
   :func:`localization_kwargs` (localize, aachen);
 - :func:`add_logging_arguments` and :func:`parse_job_args`: parse the arguments, then
   :func:`configure_logging` (``--quiet``: warnings only; ``--verbose``: debug logging, with the
   tracebacks of input errors);
-- :func:`run_cli`: input errors (:data:`CLI_ERRORS`) become one line on stderr and exit status 1.
+- :func:`run_cli`: input errors become one line on stderr and exit status 1: :data:`CLI_ERRORS`
+  in the hloc jobs (localize, aachen, reconstruct, demo), :data:`EVALUATION_ERRORS` in the
+  evaluation jobs.
 
-Moved here from ``pipelines/localize.py`` (its CLI section).
+Moved here from ``pipelines/localize.py`` (its CLI section) and ``pipelines/_common.py``
+(``add_common_arguments``, now :func:`add_evaluation_arguments`; ``setup_logging``, now part of
+:func:`configure_logging`; ``run_cli``, whose narrower error list is :data:`EVALUATION_ERRORS`).
 """
 
 from __future__ import annotations
@@ -34,11 +39,14 @@ logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
 
+#: The errors that the evaluation jobs (hpatches, megadepth, divergence) report in one line.
+EVALUATION_ERRORS: tuple[type[BaseException], ...] = (
+    DatasetError, matchers.MatcherError, CheckpointError, ImageError,
+    hio.FileLockedError, hio.JournalError)
 #: The errors that the hloc jobs (localize, aachen, reconstruct, demo) report in one line.
-CLI_ERRORS: tuple[type[BaseException], ...] = (
-    DatasetError, SubmissionError, matchers.MatcherError, CheckpointError, ImageError,
-    hio.FileLockedError, hio.JournalError, hio.PairsFileError, dense.DenseMatchingError,
-    retrieval.RetrievalError, FileNotFoundError)
+CLI_ERRORS: tuple[type[BaseException], ...] = EVALUATION_ERRORS + (
+    SubmissionError, hio.PairsFileError, dense.DenseMatchingError, retrieval.RetrievalError,
+    FileNotFoundError)
 
 
 def job_parser(job: str, doc: str, epilog: str, prog: str | None = None) -> argparse.ArgumentParser:
@@ -87,6 +95,24 @@ def run_cli(job: str, fn: Callable[[], T], errors: tuple[type[BaseException], ..
 # =============================================================================================
 # Argument groups
 # =============================================================================================
+def add_evaluation_arguments(parser: argparse.ArgumentParser, default_methods: str = "sgformer,sift") -> None:
+    """Outputs, methods, threshold, cache, device and ``--quiet`` of the evaluation jobs
+    (:mod:`sgformer_hloc.evaluation`)."""
+    parser.add_argument("--outputs", type=Path, required=True,
+                        help="output folder: results.json, results.md, figures, and cache/ (per-method, "
+                             "per-pair results reused by later runs)")
+    parser.add_argument("--methods", default=default_methods,
+                        help="comma-separated matcher specs NAME[@PRESET][:WEIGHTS]: sgformer (shipped demo "
+                             "weights), sgformer:PATH, sgformer@tiny|outdoor (random init, tests), sift, "
+                             f"loftr:PATH (default: {default_methods})")
+    parser.add_argument("--match-threshold", type=float, default=None,
+                        help="coarse confidence threshold of the learned matchers (sgformer, loftr); default: "
+                             "the checkpoint's (0.2). SIFT keeps its ratio test (0.8)")
+    parser.add_argument("--cache", type=Path, default=None, help="cache folder (default: OUTPUTS/cache)")
+    parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    add_logging_arguments(parser, verbose=None, quiet="warnings only (no progress log)")
+
+
 def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "sgformer_aachen") -> None:
     """The ``matcher`` group: ``--matcher --weights --preset --conf --match-threshold
     --resize-max`` (read back by :func:`setup_from_args`)."""

@@ -1,10 +1,12 @@
 """Figures for reports and pipelines: matches, confidence heatmaps, metric curves, models seen from
-above.
+above, and several figures tiled into one picture (:func:`compose_figures`).
 
 Uses matplotlib's object API with the Agg canvas only (no pyplot, no global backend switch), so it
 works headless and from worker processes. Every ``plot_*`` function writes ``path`` (PNG/PDF/... by
 suffix) when given and returns the :class:`matplotlib.figure.Figure` (:func:`plot_top_view` and
 :func:`plot_model`, which draws a ``pycolmap.Reconstruction`` with it: the path).
+:func:`compose_figures`, :func:`figure_to_array` and :func:`correctness_colors` moved here from
+``pipelines/_common.py``.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import logging
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+import cv2
 import numpy as np
 from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -56,6 +59,16 @@ def match_colors(scores: np.ndarray, cmap: str = "turbo", vmin: float | None = N
     lo = 0.0 if vmin is None else vmin
     hi = 1.0 if vmax is None else vmax
     return colormaps[cmap](np.clip((scores - lo) / max(hi - lo, 1e-12), 0, 1))
+
+
+def correctness_colors(correct: np.ndarray) -> np.ndarray:
+    """Green for correct, red for wrong matches (RGBA in [0, 1])."""
+    correct = np.asarray(correct, bool)
+    colors = np.zeros((len(correct), 4))
+    colors[:, 3] = 1.0
+    colors[correct, 1] = 0.85
+    colors[~correct, 0] = 0.95
+    return colors
 
 
 def plot_matches(image0: np.ndarray, image1: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
@@ -328,3 +341,46 @@ def plot_model(reconstruction: Any, path: str | Path, **kwargs: Any) -> Path:
     (``kwargs`` go to :func:`plot_top_view`). Moved here from ``pipelines/reconstruct.py``."""
     xyz = np.array([p.xyz for p in reconstruction.points3D.values()]).reshape(-1, 3)
     return plot_top_view(xyz, reconstruction_poses(reconstruction), path, **kwargs)
+
+
+# =============================================================================================
+# Composed figures
+# =============================================================================================
+def figure_to_array(fig: Figure) -> np.ndarray:
+    """RGB uint8 pixels of a matplotlib figure (Agg canvas)."""
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def compose_figures(grid: Sequence[Sequence[Any]], path: Path, gap: int = 8) -> Path:
+    """Tile figures (or RGB arrays; None = skipped) row by row into one PNG: cells top-aligned and
+    padded to the row's tallest cell, rows padded to the widest row, white gaps of ``gap`` px."""
+    rows = []
+    for row in grid:
+        cells = [figure_to_array(c) if c is not None and not isinstance(c, np.ndarray) else c for c in row]
+        cells = [c for c in cells if c is not None]
+        if not cells:
+            continue
+        h = max(c.shape[0] for c in cells)
+        padded = []
+        for c in cells:
+            pad = np.full((h, c.shape[1], 3), 255, np.uint8)
+            pad[:c.shape[0]] = c
+            padded.append(pad)
+            padded.append(np.full((h, gap, 3), 255, np.uint8))
+        rows.append(np.concatenate(padded[:-1], axis=1))
+    if not rows:
+        raise ValueError("nothing to draw")
+    width = max(r.shape[1] for r in rows)
+    out = []
+    for r in rows:
+        pad = np.full((r.shape[0], width, 3), 255, np.uint8)
+        pad[:, :r.shape[1]] = r
+        out.append(pad)
+        out.append(np.full((gap, width, 3), 255, np.uint8))
+    canvas = np.concatenate(out[:-1], axis=0)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR)):
+        raise OSError(f"Could not write {path}")
+    return path

@@ -10,13 +10,10 @@ import numpy as np
 import pytest
 from conftest import load_job
 
-from sgformer_hloc import matchers
+from sgformer_hloc import datasets, evaluation, matchers
 from sgformer_hloc import synthetic as S
+from sgformer_hloc.errors import DatasetError
 
-
-
-
-_common = load_job("_common")
 hpatches = load_job("hpatches")
 
 
@@ -89,7 +86,7 @@ def test_cache_rerun_and_added_method(dataset, tmp_path, monkeypatch):
     def no_matcher(*args, **kwargs):
         raise AssertionError("a matcher was built although everything is cached")
 
-    monkeypatch.setattr(_common, "load_matcher", no_matcher)
+    monkeypatch.setattr(evaluation, "load_matcher", no_matcher)
     third = hpatches.main(dataset, tmp_path / "out", "sift,sgformer@tiny", match_threshold=0.0)
     assert third["runs"] == {"sift": {"computed": 0, "cached": 10}, "sgformer@tiny": {"computed": 0, "cached": 10}}
     assert third["results"]["sgformer@tiny"]["mma"] == second["results"]["sgformer@tiny"]["mma"]
@@ -101,14 +98,14 @@ def test_cache_rerun_and_added_method(dataset, tmp_path, monkeypatch):
 
 
 def test_dataset_errors_name_what_is_missing(dataset, tmp_path):
-    with pytest.raises(_common.DatasetError, match="i_\\*/ and v_\\*/"):
+    with pytest.raises(DatasetError, match="i_\\*/ and v_\\*/"):
         hpatches.main(tmp_path, tmp_path / "o", "sift")
-    with pytest.raises(_common.DatasetError, match="did you mean"):
+    with pytest.raises(DatasetError, match="did you mean"):
         shutil.copytree(dataset / "v_synth000", tmp_path / "release" / "v_synth000")
         hpatches.main(tmp_path, tmp_path / "o", "sift")
     (tmp_path / "release" / "v_synth000" / "H_1_3").unlink()
     (tmp_path / "release" / "v_synth000" / "5.ppm").unlink()
-    with pytest.raises(_common.DatasetError, match="v_synth000: missing 5.ppm, H_1_3"):
+    with pytest.raises(DatasetError, match="v_synth000: missing 5.ppm, H_1_3"):
         hpatches.main(tmp_path / "release", tmp_path / "o", "sift")
     with pytest.raises(matchers.MatcherError, match="Unknown matcher"):
         hpatches.main(dataset, tmp_path / "o", "superglue")
@@ -118,8 +115,8 @@ def test_oversized_sequences_are_skipped(dataset, tmp_path):
     root = tmp_path / "hp"
     shutil.copytree(dataset / "v_synth000", root / "v_synth000")
     shutil.copytree(dataset / "v_synth000", root / "v_talent")
-    assert [s.name for s in hpatches.find_sequences(root)] == ["v_synth000"]
-    assert [s.name for s in hpatches.find_sequences(root, keep_oversized=True)] == ["v_synth000", "v_talent"]
+    assert [s.name for s in datasets.find_sequences(root)] == ["v_synth000"]
+    assert [s.name for s in datasets.find_sequences(root, keep_oversized=True)] == ["v_synth000", "v_talent"]
 
 
 def test_cli(dataset, tmp_path, capsys):

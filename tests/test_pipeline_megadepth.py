@@ -13,16 +13,13 @@ import pytest
 from conftest import load_job
 
 from sgformer_hloc import geometry as geo
-from sgformer_hloc import matchers
+from sgformer_hloc import datasets, matchers
 from sgformer_hloc import synthetic as S
+from sgformer_hloc.errors import DatasetError
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "megadepth_sample"
 INDEX_1500 = SHARED / "loftr_megadepth_test_1500_scene_info"
 
-
-
-
-_common = load_job("_common")
 megadepth = load_job("megadepth")
 
 
@@ -63,7 +60,7 @@ def test_protocol_on_exact_matches(dataset):
     """Depth-warped grid points (exact correspondences) give ~0 pose error, epipolar error and
     full precision: the hloc -> COLMAP frame shift and the protocol are consistent."""
 
-    pairs, _ = megadepth.read_pairs(dataset["root"])
+    pairs, _ = datasets.read_megadepth_pairs(dataset["root"])
     pair = max(pairs, key=lambda p: p.overlap)
     import h5py
 
@@ -91,7 +88,7 @@ def test_cache_and_missing_images(dataset, tmp_path):
 
     root = tmp_path / "md"
     shutil.copytree(dataset["root"], root)
-    pairs, stats = megadepth.read_pairs(root)
+    pairs, stats = datasets.read_megadepth_pairs(root)
     victim = pairs[0].key[0]
     (root / victim).unlink()
     expected_missing = sum(victim in p.key for p in pairs)
@@ -107,18 +104,18 @@ def test_cache_and_missing_images(dataset, tmp_path):
 
 
 def test_dataset_errors(dataset, tmp_path):
-    with pytest.raises(_common.DatasetError, match="megadepth_test_1500.txt"):
+    with pytest.raises(DatasetError, match="megadepth_test_1500.txt"):
         megadepth.main(tmp_path, tmp_path / "o", "sift")
     index = tmp_path / "index"
     index.mkdir()
     (index / "megadepth_test_1500.txt").write_text("9000_0.3_0.5\n0015_0.1_0.3")
-    with pytest.raises(_common.DatasetError, match="missing from .*9000_0.3_0.5.npz, 0015_0.1_0.3.npz"):
+    with pytest.raises(DatasetError, match="missing from .*9000_0.3_0.5.npz, 0015_0.1_0.3.npz"):
         megadepth.main(dataset["root"], tmp_path / "o", "sift", scene_info=index)
     np.save(index / "bad.npy", np.zeros(3))
     (index / "bad.npy").rename(index / "bad.npz")
-    with pytest.raises(_common.DatasetError, match="bad.npz"):
+    with pytest.raises(DatasetError, match="bad.npz"):
         megadepth.main(dataset["root"], tmp_path / "o", "sift", scene_info=index / "bad.npz")
-    with pytest.raises(_common.DatasetError, match="none of the .* listed pairs"):
+    with pytest.raises(DatasetError, match="none of the .* listed pairs"):
         megadepth.main(tmp_path, tmp_path / "o", "sift", scene_info=dataset["index_dir"])
     with pytest.raises(SystemExit, match="megadepth: error: .*megadepth_test_1500.txt"):
         megadepth.cli(["--dataset", str(tmp_path), "--outputs", str(tmp_path / "o"), "--methods", "sift"])
@@ -135,7 +132,7 @@ def test_cli(dataset, tmp_path, capsys):
 
 @pytest.mark.skipif(not INDEX_1500.is_dir(), reason="../shared/data/megadepth_sample absent")
 def test_real_1500_index(tmp_path):
-    pairs, stats = megadepth.read_pairs(INDEX_1500)
+    pairs, stats = datasets.read_megadepth_pairs(INDEX_1500)
     assert stats["listed_pairs"] == 1500 and stats["unique_pairs"] == 1500
     assert stats["scenes"] == ["0015_0.1_0.3", "0015_0.3_0.5", "0022_0.1_0.3", "0022_0.3_0.5", "0022_0.5_0.7"]
     assert sum(p.scene.startswith("0015") for p in pairs) == 600
@@ -145,7 +142,7 @@ def test_real_1500_index(tmp_path):
     assert first.key[0].startswith("Undistorted_SfM/0022/images/")
     assert first.overlap == pytest.approx(0.128, abs=1e-3)
     assert np.linalg.det(first.T_0to1[:3, :3]) == pytest.approx(1.0)
-    with pytest.raises(_common.DatasetError, match="none of the 1500 listed pairs"):
+    with pytest.raises(DatasetError, match="none of the 1500 listed pairs"):
         megadepth.main(SHARED, tmp_path / "o", "sift")
 
 

@@ -1,4 +1,4 @@
-"""Harness shared by the evaluation jobs (hpatches, megadepth, divergence).
+"""The harness of the evaluation jobs (hpatches, megadepth, divergence).
 
 - :func:`parse_methods`: ``SPEC[,SPEC...]`` with ``SPEC = NAME[@PRESET][:WEIGHTS]`` (the
   :func:`sgformer_hloc.matchers.load` specs) -> :class:`Method` (label, weights path and sha256).
@@ -9,13 +9,18 @@
   of everything the results depend on (spec, weights sha256, job settings, dataset), so a rerun
   recomputes nothing and an added method computes only itself.
 - :func:`run_method`: compute the pairs missing from a method's cache (tqdm), then read them all.
-- :func:`write_results` (results.json with conf, weights sha256 and version), :func:`markdown_table`,
-  :func:`compose_figures` (several matplotlib figures tiled into one PNG).
+- :func:`write_results` (results.json with conf, weights sha256 and version), :func:`markdown_table`
+  and :func:`fmt` (results.md).
+
+Moved here from ``pipelines/_common.py``; its other parts went to their own homes: the dataset
+readers to :mod:`sgformer_hloc.datasets`, ``DatasetError`` to :mod:`sgformer_hloc.errors`, the CLI
+helpers to :mod:`sgformer_hloc.jobs`, ``compose_figures`` and ``correctness_colors`` to
+:mod:`sgformer_hloc.viz`, ``jsonable``, ``finite_or_none`` and ``write_text_atomic`` to
+:mod:`sgformer_hloc.io`.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import logging
@@ -26,18 +31,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
-import sgformer_hloc
-from sgformer_hloc import io as hio
-from sgformer_hloc import matchers
-from sgformer_hloc.errors import DatasetError
-from sgformer_hloc.images import ImageError
-from sgformer_hloc.progress import progress
+from . import __version__
+from . import io as hio
+from . import matchers
+from .progress import progress
 
-logger = logging.getLogger("sgformer_hloc.pipelines")
+logger = logging.getLogger(__name__)
 
 CACHE_FORMAT = 1
 # Sides of the resized images are floored to the network's multiple: SGFormer pads internally to
@@ -50,6 +52,8 @@ DFACTOR = {"sgformer": 16, "loftr": 8, "sift": 8}
 # =============================================================================================
 @dataclass
 class Method:
+    """A matcher spec resolved: name, preset, weights path and their sha256 (the cache identity)."""
+
     spec: str
     name: str
     preset: str | None
@@ -146,26 +150,6 @@ def method_threshold(method: Method, match_threshold: float | None) -> float | N
     return match_threshold if method.name in ("sgformer", "loftr") else None
 
 
-def add_common_arguments(parser: argparse.ArgumentParser, default_methods: str = "sgformer,sift") -> None:
-    parser.add_argument("--outputs", type=Path, required=True,
-                        help="output folder: results.json, results.md, figures, and cache/ (per-method, "
-                             "per-pair results reused by later runs)")
-    parser.add_argument("--methods", default=default_methods,
-                        help="comma-separated matcher specs NAME[@PRESET][:WEIGHTS]: sgformer (shipped demo "
-                             "weights), sgformer:PATH, sgformer@tiny|outdoor (random init, tests), sift, "
-                             f"loftr:PATH (default: {default_methods})")
-    parser.add_argument("--match-threshold", type=float, default=None,
-                        help="coarse confidence threshold of the learned matchers (sgformer, loftr); default: "
-                             "the checkpoint's (0.2). SIFT keeps its ratio test (0.8)")
-    parser.add_argument("--cache", type=Path, default=None, help="cache folder (default: OUTPUTS/cache)")
-    parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
-    parser.add_argument("--quiet", action="store_true", help="warnings only (no progress log)")
-
-
-def setup_logging(quiet: bool = False) -> None:
-    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO,
-                        format="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%H:%M:%S")
-
 
 # =============================================================================================
 # Per-method, per-pair cache
@@ -232,6 +216,8 @@ class PairCache:
 
 @dataclass
 class MethodRun:
+    """A method's records of every pair and how many were computed / read from its cache."""
+
     method: Method
     records: dict  # pair -> (arrays, extra)
     computed: int
@@ -278,45 +264,21 @@ def method_summary(run: MethodRun, **settings: Any) -> dict:
     return {**run.method.info(), **settings,
             "match_threshold": thresholds[0] if len(thresholds) == 1 else thresholds,
             "cache": str(run.cache_path), "computed_pairs": run.computed, "cached_pairs": run.cached,
-            "mean_time_s": finite_or_none(float(np.mean(times))) if times else None}
+            "mean_time_s": hio.finite_or_none(float(np.mean(times))) if times else None}
 
 
 # =============================================================================================
 # Outputs
 # =============================================================================================
-def finite_or_none(x: Any) -> Any:
-    """JSON-safe value: NaN / inf -> None (JSON null), numpy scalars -> Python."""
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
-def jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, Path):
-        return str(obj)
-    return finite_or_none(obj)
-
-
 def write_results(outputs: Path, job: str, conf: dict, methods: list[dict], results: dict,
                   **extra: Any) -> Path:
     """``outputs/results.json``: job, version, conf, per-method info (weights sha256, cache,
     computed / cached pairs) and results. Non-finite numbers are written as null."""
-    payload = {"job": job, "sgformer_hloc_version": sgformer_hloc.__version__,
+    payload = {"job": job, "sgformer_hloc_version": __version__,
                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "conf": conf, "methods": methods,
                "results": results, **extra}
     path = Path(outputs) / "results.json"
-    hio.write_json_atomic(path, jsonable(payload))
+    hio.write_json_atomic(path, hio.jsonable(payload))
     return path
 
 
@@ -337,70 +299,3 @@ def fmt(x: Any, digits: int = 3, scientific: bool = False) -> str:
         return x
     return f"{x:.{digits}e}" if scientific else f"{x:.{digits}f}"
 
-
-def write_text_atomic(path: Path, text: str) -> Path:
-    with hio.atomic_path(path) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-    return path
-
-
-def figure_to_array(fig) -> np.ndarray:
-    """RGB uint8 pixels of a matplotlib figure (Agg canvas)."""
-    fig.canvas.draw()
-    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
-
-
-def compose_figures(grid: Sequence[Sequence[Any]], path: Path, gap: int = 8) -> Path:
-    """Tile figures (or RGB arrays; None = skipped) row by row into one PNG: cells top-aligned and
-    padded to the row's tallest cell, rows padded to the widest row, white gaps of ``gap`` px."""
-    rows = []
-    for row in grid:
-        cells = [figure_to_array(c) if c is not None and not isinstance(c, np.ndarray) else c for c in row]
-        cells = [c for c in cells if c is not None]
-        if not cells:
-            continue
-        h = max(c.shape[0] for c in cells)
-        padded = []
-        for c in cells:
-            pad = np.full((h, c.shape[1], 3), 255, np.uint8)
-            pad[:c.shape[0]] = c
-            padded.append(pad)
-            padded.append(np.full((h, gap, 3), 255, np.uint8))
-        rows.append(np.concatenate(padded[:-1], axis=1))
-    if not rows:
-        raise ValueError("nothing to draw")
-    width = max(r.shape[1] for r in rows)
-    out = []
-    for r in rows:
-        pad = np.full((r.shape[0], width, 3), 255, np.uint8)
-        pad[:, :r.shape[1]] = r
-        out.append(pad)
-        out.append(np.full((gap, width, 3), 255, np.uint8))
-    canvas = np.concatenate(out[:-1], axis=0)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"Could not write {path}")
-    return path
-
-
-def correctness_colors(correct: np.ndarray) -> np.ndarray:
-    """Green for correct, red for wrong matches (RGBA in [0, 1])."""
-    correct = np.asarray(correct, bool)
-    colors = np.zeros((len(correct), 4))
-    colors[:, 3] = 1.0
-    colors[correct, 1] = 0.85
-    colors[~correct, 0] = 0.95
-    return colors
-
-
-def run_cli(job: str, fn: Callable[[], dict]) -> dict:
-    """Run a job's main from its CLI: dataset / matcher errors become one line on stderr and exit status 1."""
-    import sys
-
-    try:
-        return fn()
-    except (DatasetError, matchers.MatcherError, sgformer_hloc.CheckpointError, ImageError,
-            hio.FileLockedError, hio.JournalError) as err:
-        logging.getLogger(logger.name).debug("error", exc_info=True)
-        sys.exit(f"{job}: error: {err}")
