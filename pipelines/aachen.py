@@ -52,12 +52,10 @@ def cli(argv: list[str] | None = None) -> dict:
                     **jobs.localization_kwargs(args))
 
     report = jobs.run_cli(JOB, run)
-    print(f"Aachen v{report['version']}: localized {report['num_localized']} / {report['num_queries']} "
-          f"queries ({report['num_failed']} failed{', filled' if report['filled'] else ''}); "
-          f"submission {report['submission']} ({report['submission_lines']} lines, validated)")
-    if report["table"]:
-        print(report["table"])
-    return report
+    return jobs.print_report(
+        f"Aachen v{report['version']}: localized {report['num_localized']} / {report['num_queries']} "
+        f"queries ({report['num_failed']} failed{', filled' if report['filled'] else ''}); "
+        f"submission {report['submission']} ({report['submission_lines']} lines, validated)", report)
 
 
 if __name__ == "__main__":

@@ -60,11 +60,8 @@ def cli(argv: list[str] | None = None) -> dict:
                     results_name=args.results_name, **jobs.localization_kwargs(args))
 
     report = jobs.run_cli(JOB, run)
-    print(f"Localized {report['num_localized']} / {report['num_queries']} queries; submission "
-          f"{report['submission']}")
-    if report["table"]:
-        print(report["table"])
-    return report
+    return jobs.print_report(f"Localized {report['num_localized']} / {report['num_queries']} queries; "
+                             f"submission {report['submission']}", report)
 
 
 if __name__ == "__main__":

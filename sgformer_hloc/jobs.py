@@ -92,6 +92,14 @@ def run_cli(job: str, fn: Callable[[], T], errors: tuple[type[BaseException], ..
         sys.exit(f"{job}: error: {err}")
 
 
+def print_report(summary: str, report: dict) -> dict:
+    """A localization job's end: its one-line summary, then its recall table when there is one."""
+    print(summary)
+    if report.get("table"):
+        print(report["table"])
+    return report
+
+
 # =============================================================================================
 # Argument groups
 # =============================================================================================
