@@ -30,7 +30,6 @@ import argparse
 import hashlib
 import json
 import logging
-import os
 import time
 from pathlib import Path
 from typing import Any, Sequence
@@ -39,6 +38,7 @@ import cv2
 import numpy as np
 import torch
 
+from ... import io as hio
 from ...images import read_image
 from ..supervision import INVALID_COORD as INVALID
 from .common import PairDataset, read_gray, resize_pad
@@ -82,12 +82,6 @@ def verify(k0: np.ndarray, k1: np.ndarray, threshold: float, seed: int = 0) -> n
     return mask.ravel().astype(bool)
 
 
-def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
-
-
 def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg", window: int | None = None,
           resize_max: int = 1024, ransac_px: float = 1.0, min_inliers: int = 60, min_ratio: float = 0.3,
           max_pairs_per_folder: int | None = None) -> dict[str, Any]:
@@ -120,7 +114,7 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
                 len(manifest["pairs"]), len(manifest["rejected"]))
 
     def save_manifest() -> None:
-        _write_atomic(manifest_path, lambda p: p.write_text(json.dumps(manifest, indent=1)))
+        hio.write_json_atomic(manifest_path, manifest)
 
     last = time.monotonic()
     for p0, p1 in progress(todo, desc=f"labelling ({teacher})", unit="pair"):
@@ -140,7 +134,8 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
         else:
             arrays = {"keypoints0": res["keypoints0"][inl], "keypoints1": res["keypoints1"][inl],
                       "scores": res["scores"][inl]}
-            _write_atomic(out / f"{pid}.npz", lambda p: np.savez(open(p, "wb"), **arrays))
+            with hio.atomic_path(out / f"{pid}.npz") as tmp, open(tmp, "wb") as f:
+                np.savez(f, **arrays)
             manifest["pairs"][pid] = entry
         if time.monotonic() - last > 30:
             save_manifest()
