@@ -77,6 +77,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from . import distributed
 from . import io as hio
 from .confs import MODEL_DEFAULTS, PREPROCESSING_DEFAULTS
 from .images import ImageError, read_image, resize_tensor
@@ -86,9 +87,13 @@ logger = logging.getLogger(__name__)
 
 ENV_CRASH_AFTER = "SGFORMER_DENSE_CRASH_AFTER"
 ENV_CRASH_IN = "SGFORMER_DENSE_CRASH_IN"
+ENV_CRASH_RANK = "SGFORMER_DENSE_CRASH_RANK"
 CRASH_EXIT_CODE = 75
 PROVENANCE_ATTRS = ("sgformer_conf", "sgformer_fingerprint", "sgformer_weights_sha256",
                     "sgformer_version")
+#: collective timeout of sharded runs: the ranks wait for rank 0's image checks and merge, which
+#: take many minutes at Aachen scale (a dead rank is noticed at once: torchrun stops the others)
+DIST_TIMEOUT_MIN = 12 * 60
 Pair = tuple[str, str]
 Matcher = Callable[[dict], dict]
 
@@ -245,12 +250,14 @@ def _worker_init(_: int) -> None:
 
 
 def default_num_workers() -> int:
-    """DataLoader workers fitted to the machine: one core is left to the main process, at most 8."""
+    """DataLoader workers fitted to the machine: one core is left to each process on the node
+    (torchrun's ``LOCAL_WORLD_SIZE``), at least 1, at most 8."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
-    return max(1, min(8, cores - 1))
+    local = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return max(1, min(8, cores // local - 1))
 
 
 def check_images(image_dir: Path, names: Iterable[str], num_threads: int = 1) -> dict[str, tuple[int, int]]:
@@ -458,15 +465,27 @@ class DenseStats:
     matching: float = 0.0
     aggregation: float = 0.0
     writing: float = 0.0
+    loop: float = 0.0  # matching loop without the model build (sharded: the slowest rank's)
+    world_size: int = 1
 
     @property
     def pairs_per_s(self) -> float:
-        loop = self.matching - self.model_build
-        return self.pairs_matched / loop if loop > 0 else float("nan")
+        return self.pairs_matched / self.loop if self.loop > 0 else float("nan")
 
     @property
     def outside_forward(self) -> float:
-        return 1.0 - self.forward / self.wall if self.wall > 0 else float("nan")
+        """Share of the processes' time outside the forward (sharded: over all ranks)."""
+        busy = self.wall * self.world_size
+        return 1.0 - self.forward / busy if busy > 0 else float("nan")
+
+    def merge_ranks(self, ranks: list[dict]) -> None:
+        """Rank 0's view of a sharded run: pairs and forward time of all ranks, the slowest loop."""
+        self.world_size = len(ranks)
+        self.pairs_matched = sum(r["pairs_matched"] for r in ranks)
+        self.forward = sum(r["forward"] for r in ranks)
+        self.loop = max(r["loop"] for r in ranks)
+        self.matching = max(r["matching"] for r in ranks)
+        self.model_build = max(r["model_build"] for r in ranks)
 
 
 last_stats: DenseStats | None = None  # statistics of the latest run in this process
@@ -475,7 +494,7 @@ last_stats: DenseStats | None = None  # statistics of the latest run in this pro
 class _Crash:
     """Deterministic hard exits for the kill tests (see the module docstring)."""
 
-    def __init__(self) -> None:
+    def __init__(self, rank: int = 0) -> None:
         after = os.environ.get(ENV_CRASH_AFTER)
         self.after = int(after) if after not in (None, "") else None
         self.where = os.environ.get(ENV_CRASH_IN, "").strip().lower() or None
@@ -483,6 +502,9 @@ class _Crash:
             raise ValueError(f"{ENV_CRASH_IN} must be journal|features|matches|commit, "
                              f"not {self.where!r}")
         self.count = 0
+        only = os.environ.get(ENV_CRASH_RANK, "")
+        if only != "" and int(only) != rank:  # sharded runs: crash one rank only
+            self.after = self.where = None
 
     @staticmethod
     def exit(what: str) -> None:
@@ -618,8 +640,7 @@ def recover(matches: Path, features: Path | None = None) -> bool:
                 hio.replace_file(tmp, final)
         logger.info("Completed the interrupted commit of %s.", matches)
         marker.unlink()
-        journal = work / "journal.bin"
-        if journal.exists():
+        for journal in _journal_files(work):
             journal.unlink()
         rolled = True
     for tmp in [_tmp_path(matches)] + ([_tmp_path(features)] if features is not None else []):
@@ -640,14 +661,102 @@ def _normalize_refs(features_ref: Any) -> list[Path]:
     raise TypeError(f"features_ref must be a Path or a list of Paths, not {type(features_ref)}")
 
 
+def journal_name(world_size: int, rank: int) -> str:
+    """A rank's journal in the run's work folder (every ``journal*.bin`` there is the run's)."""
+    return "journal.bin" if world_size == 1 else f"journal.rank{rank}.bin"
+
+
+def _journal_files(work: Path) -> list[Path]:
+    return sorted(work.glob("journal*.bin")) if work.is_dir() else []
+
+
+def _remove_journals(work: Path) -> None:
+    for path in _journal_files(work):
+        path.unlink()
+    if work.exists() and not any(work.iterdir()):
+        work.rmdir()
+
+
+@dataclasses.dataclass
+class _Plan:
+    """What rank 0 found in the files and journals, and what is to do (broadcast to every rank)."""
+
+    pending: list[Pair]
+    done: set[Pair]
+    to_match: list[Pair]
+    ref_names: dict[str, Path]
+    existing_q: set[str]
+    required: set[str]
+    fixed: set[str]
+    pairs_total: int
+    pairs_from_journal: int
+
+
+def _plan_run(stack: ExitStack, pairs: Path, image_dir: Path, features_q: Path, matches_path: Path,
+              refs: list[Path], fingerprint: str, journal_meta: dict, overwrite: bool,
+              num_workers: int, version: str) -> _Plan:
+    """Take the run locks, finish a half-done commit, read what is stored and journaled, check the
+    images still to match (all bad ones in one error). Writes nothing: a refused run leaves nothing."""
+    stack.enter_context(hio.RunLock(matches_path))
+    if features_q.resolve() != matches_path.resolve():
+        stack.enter_context(hio.RunLock(features_q))
+    recover(matches_path, features_q)
+
+    all_pairs = hio.unique_pairs(hio.parse_pairs(pairs))
+    hio.check_pair_keys(all_pairs)
+    ref_names: dict[str, Path] = {}
+    for path in refs:
+        for name in hio.list_h5_names(path):
+            ref_names.setdefault(name, path)
+    existing_q: set[str] = set()
+    done: set[Pair] = set()
+    for path in (features_q, matches_path):
+        if not path.exists():
+            continue
+        with hio.open_h5(path, "r") as fd:
+            _check_provenance(path, fd, fingerprint, version)
+            if path == matches_path:
+                done = {p for p in all_pairs if hio.has_pair(fd, *p)}
+            elif len(fd.keys()):
+                existing_q = set(_h5_names(fd))
+    pending = list(all_pairs) if overwrite else [p for p in all_pairs if p not in done]
+    images = {n for p in pending for n in p}
+    required = images - set(ref_names)
+    if not overwrite:
+        required -= existing_q
+    fixed = (set(ref_names) | existing_q) - required
+
+    in_journal: set[Pair] = set()
+    for path in _journal_files(_work_dir(matches_path)) if pending else []:
+        journal = hio.PairJournal(path, journal_meta)
+        try:
+            journal.open()  # checks the run's configuration, cuts a torn last record
+        except hio.JournalError as err:
+            raise DenseMatchingError(str(err)) from None
+        in_journal.update(p for p in pending if p in journal)
+        journal.close()
+    to_match = [p for p in pending if p not in in_journal]
+    if in_journal:
+        logger.info("Resuming: %d of %d pairs are already matched in %s.", len(in_journal),
+                    len(pending), _work_dir(matches_path))
+    if to_match:
+        check_images(image_dir, {n for p in to_match for n in p}, max(1, num_workers))
+    return _Plan(pending, done, to_match, ref_names, existing_q, required, fixed, len(all_pairs),
+                 len(in_journal))
+
+
+def _failure(err: BaseException) -> str:
+    return f"{type(err).__name__}: {err}"
+
+
 @torch.no_grad()
 def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = None,
          matches: Path | None = None, features: Path | str | None = None,
          features_ref: Path | list[Path] | None = None, max_error: float | None = None,
          cell_size: float | None = None, max_kps: int | None = 8192, overwrite: bool = False,
          *, matcher: Matcher | None = None, num_workers: int | None = None,
-         device: str | torch.device | None = None, amp: bool | None = None
-         ) -> tuple[Path, Path]:
+         device: str | torch.device | None = None, amp: bool | None = None,
+         world_size: int | None = None, rank: int | None = None) -> tuple[Path, Path]:
     """Dense matching with hloc's ``match_dense.main`` meaning; returns ``(features, matches)``.
 
     Args:
@@ -668,13 +777,19 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
             resized frame (torch or numpy). An optional ``provenance`` attribute (JSON-able)
             identifies it in the files.
         num_workers: DataLoader workers decoding images (default :func:`default_num_workers`).
-        device: default CUDA when available, else CPU. amp: CUDA autocast (default on).
+        device: default CUDA when available, else CPU (several ranks: ``cuda:LOCAL_RANK``).
+            amp: CUDA autocast (default on).
+        world_size, rank: sharding over processes (default: torchrun's ``WORLD_SIZE`` / ``RANK``,
+            else one process). Every rank calls ``main`` with the same arguments; rank 0 plans
+            (locks, stored pairs, journals, image checks), each rank matches every
+            ``world_size``-th pair still to do into its own journal, and rank 0 merges all journals
+            into the same files a single process writes. A killed rank or merge loses no
+            journaled pair: rerunning the same command (any world size) completes the files.
     """
     global last_stats
     from . import __version__
     t_start = time.perf_counter()
     stats = DenseStats()
-    crash = _Crash()
 
     conf = copy.deepcopy(conf)
     conf["model"] = {**MODEL_DEFAULTS, **conf.get("model", {})}
@@ -697,7 +812,6 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
     for path in refs:
         if not path.exists():
             raise FileNotFoundError(f"Reference feature file {path}.")
-    logger.info("Dense matching with conf %s", json.dumps(conf, default=str))
 
     if matcher is not None:
         model_prov = getattr(matcher, "provenance", None) or {
@@ -713,108 +827,122 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
                        "max_error": conf["max_error"], "cell_size": conf["cell_size"],
                        "cell_keypoint": conf["cell_keypoint"]}
     fingerprint = json.dumps(fingerprint_obj, sort_keys=True, default=str)
+    journal_meta = {"fingerprint": fingerprint_obj}
+    dinfo = distributed.setup(str(device) if device is not None else "auto", DIST_TIMEOUT_MIN,
+                              world_size, rank)
+    if dinfo.enabled:
+        device = dinfo.device
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     num_workers = default_num_workers() if num_workers is None else int(num_workers)
+    crash = _Crash(dinfo.rank)
+    if dinfo.is_main:
+        logger.info("Dense matching with conf %s%s", json.dumps(conf, default=str),
+                    f" on {dinfo.world_size} processes" if dinfo.enabled else "")
 
     with ExitStack() as stack:
-        stack.enter_context(hio.RunLock(matches_path))
-        if features_q.resolve() != matches_path.resolve():
-            stack.enter_context(hio.RunLock(features_q))
-        recover(matches_path, features_q)
-
-        # ---- what is there, what is to do
-        all_pairs = hio.unique_pairs(hio.parse_pairs(pairs))
-        hio.check_pair_keys(all_pairs)
-        stats.pairs_total = len(all_pairs)
-        ref_names: dict[str, Path] = {}
-        for path in refs:
-            for name in hio.list_h5_names(path):
-                ref_names.setdefault(name, path)
-        existing_q: set[str] = set()
-        done: set[Pair] = set()
-        for path in (features_q, matches_path):
-            if not path.exists():
-                continue
-            with hio.open_h5(path, "r") as fd:
-                _check_provenance(path, fd, fingerprint, __version__)
-                if path == matches_path:
-                    done = {p for p in all_pairs if hio.has_pair(fd, *p)}
-                elif len(fd.keys()):
-                    existing_q = set(_h5_names(fd))
-        pending = list(all_pairs) if overwrite else [p for p in all_pairs if p not in done]
-        images = {n for p in pending for n in p}
-        required = images - set(ref_names)
-        if not overwrite:
-            required -= existing_q
-        fixed = (set(ref_names) | existing_q) - required
-        if not pending:
-            logger.info("All pairs exist. Skipping dense matching.")
+        stack.callback(dinfo.close)
+        # ---- rank 0 plans; every rank gets the plan or rank 0's refusal
+        plan: _Plan | None = None
+        refusal: BaseException | None = None
+        if dinfo.is_main:
+            try:
+                plan = _plan_run(stack, pairs, image_dir, features_q, matches_path, refs,
+                                 fingerprint, journal_meta, overwrite, num_workers, __version__)
+            except Exception as err:
+                if not dinfo.enabled:
+                    raise
+                refusal = err
+        shared = distributed.broadcast(plan if refusal is None else _failure(refusal), dinfo)
+        if refusal is not None:
+            raise refusal
+        if isinstance(shared, str):
+            raise DenseMatchingError(f"Rank 0 refused the run: {shared}")
+        plan = shared
+        stats.pairs_total, stats.pairs_from_journal = plan.pairs_total, plan.pairs_from_journal
+        if not plan.pending:
+            if dinfo.is_main:
+                logger.info("All pairs exist. Skipping dense matching.")
             stats.wall = time.perf_counter() - t_start
             last_stats = stats
             return features_q, matches_path
-
-        work = _work_dir(matches_path)
-        work_existed = work.exists()
-        model: torch.nn.Module | None = None
-        journal = hio.PairJournal(work / "journal.bin", {"fingerprint": fingerprint_obj})
-        try:
-            journal.open()
-        except hio.JournalError as err:
-            raise DenseMatchingError(str(err)) from None
-        stack.callback(journal.close)
-        journal._crash_hook = crash.journal_hook()
-        in_journal = {p for p in pending if p in journal}
-        to_match = [p for p in pending if p not in in_journal]
-        stats.pairs_from_journal = len(in_journal)
-        if in_journal:
-            logger.info("Resuming: %d of %d pairs are already matched in %s.", len(in_journal),
-                        len(pending), journal.path)
-
-        # ---- inputs: all bad images in one error, before matching; a refused run leaves nothing
-        if to_match:
-            try:
-                check_images(image_dir, {n for p in to_match for n in p}, max(1, num_workers))
-            except Exception:
-                if not journal.index:  # it holds no result: nothing to keep for a rerun
-                    journal.close()
-                    (work / "journal.bin").unlink(missing_ok=True)
-                    if not work_existed and work.exists() and not any(work.iterdir()):
-                        work.rmdir()
-                raise
         stats.setup = time.perf_counter() - t_start
 
-        # ---- dense matching
+        # ---- dense matching: this rank's share of the pairs into this rank's journal
+        work = _work_dir(matches_path)
+        mine = plan.to_match[dinfo.rank::dinfo.world_size]
         t_match = time.perf_counter()
-        if to_match:
-            if matcher is None:
-                model = DenseModel(conf["model"], amp=amp).eval().to(device)
-                stats.model_build = time.perf_counter() - t_match
-                call = model
-            else:
-                call = matcher
-            stats.forward += _match_pairs(call, to_match, image_dir, conf["preprocessing"], fixed,
-                                          journal, device, num_workers, crash,
-                                          pass_names=matcher is not None)
-            del model
-        stats.pairs_matched = len(to_match)
+        failed: BaseException | None = None
+        try:
+            if mine:
+                journal = hio.PairJournal(work / journal_name(dinfo.world_size, dinfo.rank),
+                                          journal_meta).open()
+                journal._crash_hook = crash.journal_hook()
+                try:
+                    if matcher is None:
+                        call: Callable = DenseModel(conf["model"], amp=amp).eval().to(device)
+                        stats.model_build = time.perf_counter() - t_match
+                    else:
+                        call = matcher
+                    stats.forward += _match_pairs(call, mine, image_dir, conf["preprocessing"],
+                                                  plan.fixed, journal, device, num_workers, crash,
+                                                  pass_names=matcher is not None)
+                    del call
+                    journal.sync()
+                finally:
+                    journal.close()
+        except Exception as err:
+            if not dinfo.enabled:
+                raise
+            failed = err
+        stats.pairs_matched = len(mine)
         stats.matching = time.perf_counter() - t_match
-        journal.sync()
-        crash.before_finalize()
+        stats.loop = stats.matching - stats.model_build
+        reports = distributed.gather((None if failed is None else _failure(failed),
+                                      dataclasses.asdict(stats)), dinfo)
 
-        # ---- aggregation and writing
-        _finalize(conf, pending, journal, features_q, matches_path, ref_names, existing_q,
-                  required, done if overwrite else set(), max_kps, overwrite, crash, stats,
-                  fingerprint, weights_sha, __version__)
-        journal.close()
-        if (work / "journal.bin").exists():
-            (work / "journal.bin").unlink()
-        if work.exists() and not any(work.iterdir()):
-            work.rmdir()
+        # ---- rank 0 merges every journal into the files; the other ranks wait for the outcome
+        merge_failed: BaseException | None = None
+        if dinfo.is_main:
+            try:
+                if failed is not None:
+                    raise failed
+                for r, (msg, _) in enumerate(reports):
+                    if msg is not None:
+                        raise DenseMatchingError(
+                            f"Rank {r} failed: {msg}\nThe pairs matched so far are journaled in {work}; "
+                            "rerun the same command to finish.")
+                if dinfo.enabled:
+                    stats.merge_ranks([s for _, s in reports])
+                crash.before_finalize()
+                journals = hio.JournalSet([hio.PairJournal(p, journal_meta).open()
+                                           for p in _journal_files(work)])
+                try:
+                    _finalize(conf, plan.pending, journals, features_q, matches_path,
+                              plan.ref_names, plan.existing_q, plan.required,
+                              plan.done if overwrite else set(), max_kps, overwrite, crash, stats,
+                              fingerprint, weights_sha, __version__)
+                finally:
+                    journals.close()
+                _remove_journals(work)
+            except Exception as err:
+                if not dinfo.enabled:
+                    raise
+                merge_failed = err
+        outcome = distributed.broadcast(None if merge_failed is None else _failure(merge_failed),
+                                        dinfo)
+        if merge_failed is not None:
+            raise merge_failed
+        if failed is not None:
+            raise failed
+        if outcome is not None:
+            raise DenseMatchingError(f"Rank 0 failed to write the files: {outcome}")
     stats.wall = time.perf_counter() - t_start
     last_stats = stats
-    logger.info("Dense matching done: %d pairs (%d matched now) in %.1f s, %.2f pairs/s, %.1f%% "
-                "of the time outside the network forward.", stats.pairs_total, stats.pairs_matched,
-                stats.wall, stats.pairs_per_s, 100 * stats.outside_forward)
+    if dinfo.is_main:
+        logger.info("Dense matching done: %d pairs (%d matched now%s) in %.1f s, %.2f pairs/s, "
+                    "%.1f%% of the time outside the network forward.", stats.pairs_total,
+                    stats.pairs_matched, f" by {dinfo.world_size} processes" if dinfo.enabled else "",
+                    stats.wall, stats.pairs_per_s, 100 * stats.outside_forward)
     return features_q, matches_path
 
 
@@ -909,7 +1037,7 @@ def _stale_pairs(fd: h5py.File, rebuilt: set[str], keep: set[Pair]) -> list[str]
     return stale
 
 
-def _finalize(conf: dict, pending: list[Pair], journal: hio.PairJournal, features_q: Path,
+def _finalize(conf: dict, pending: list[Pair], journal: hio.JournalSet, features_q: Path,
               matches_path: Path, ref_names: dict[str, Path], existing_q: set[str],
               required: set[str], replaced_pairs: set[Pair], max_kps: int | None,
               overwrite: bool, crash: _Crash, stats: DenseStats, fingerprint: str,
@@ -1048,3 +1176,106 @@ def _finalize(conf: dict, pending: list[Pair], journal: hio.PairJournal, feature
             crash.in_write("commit")
     (work / "commit.json").unlink()
     stats.writing = time.perf_counter() - t1
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line: ``python -m sgformer_hloc.dense`` (one process) or ``torchrun --nproc_per_node N
+# -m sgformer_hloc.dense`` (sharded)
+
+CLI_DOC = """Dense matching of a pairs file into hloc's features + matches HDF5 files (hloc's match_dense).
+
+One process, or several with torchrun (every rank matches every N-th pair still to do, rank 0
+merges them into the same two files a single process writes). A killed run loses no matched pair:
+rerun the same command, with any number of processes.
+"""
+
+CLI_EPILOG = """examples:
+  python -m sgformer_hloc.dense --pairs pairs-db.txt --images datasets/aachen/images_upright \\
+      --export-dir outputs/aachen
+  torchrun --nproc_per_node 2 -m sgformer_hloc.dense --pairs pairs-db.txt \\
+      --images datasets/aachen/images_upright --export-dir outputs/aachen --resize-max 640
+
+outputs (hloc's names): EXPORT_DIR/feats_<conf output>.h5 and
+EXPORT_DIR/<conf output>_<pairs file stem>.h5; --features / --matches change them.
+On a CPU, torchrun gives each process one torch thread (OMP_NUM_THREADS=1) unless set otherwise.
+"""
+
+
+def cli(argv: Sequence[str] | None = None) -> tuple[Path, Path]:
+    """``python -m sgformer_hloc.dense``: parse, set up the matcher, run :func:`main`."""
+    from . import jobs
+    from .matching import matching_setup
+
+    parser = jobs.job_parser("dense", CLI_DOC, CLI_EPILOG, prog="python -m sgformer_hloc.dense")
+    parser.add_argument("--pairs", type=Path, required=True, help="pairs file (one 'name0 name1' per line)")
+    parser.add_argument("--images", type=Path, required=True, help="folder the pair names are relative to")
+    parser.add_argument("--export-dir", type=Path, default=None,
+                        help="output folder of the two HDF5 files (needed unless --features and "
+                             "--matches are file paths)")
+    parser.add_argument("--features", default=None,
+                        help="features file-name prefix (default 'feats_'), or a path ending in .h5 "
+                             "(then --matches too)")
+    parser.add_argument("--matches", type=Path, default=None, help="matches file path (default: hloc's name)")
+    parser.add_argument("--features-ref", type=Path, nargs="+", default=None,
+                        help="feature files whose keypoints stay fixed (localization: the reference "
+                             "model's features)")
+    parser.add_argument("--max-kps", default="8192",
+                        help="keypoints kept per built image (default 8192, hloc's reference pass); "
+                             "'none': no top-k, queries stay unquantized (hloc's localization pass)")
+    parser.add_argument("--max-error", type=float, default=None, help="quantization: sub-bin size in px (default: the conf's)")
+    parser.add_argument("--cell-size", type=float, default=None, help="quantization: cell size in px (default: the conf's)")
+    parser.add_argument("--overwrite", action="store_true", help="recompute pairs that are already stored")
+    parser.add_argument("--rotation-tta", action="store_true",
+                        help="SGFormer on each pair and on image 1 rotated by 180 deg, the orientation with "
+                             "more matches wins")
+    parser.add_argument("--num-workers", type=int, default=None,
+                        help="image-decoding workers per process (default: the cores per process minus 1, "
+                             "at least 1; used on runs of 16 pairs or more)")
+    parser.add_argument("--device", default=None,
+                        help="torch device (default: cuda if available, else cpu; with torchrun cuda:LOCAL_RANK)")
+    parser.add_argument("--stats", type=Path, default=None,
+                        help="write the run's timings and counts as JSON to this file (rank 0)")
+    jobs.add_matcher_arguments(parser)
+    jobs.add_logging_arguments(parser)
+    args = jobs.parse_job_args(parser, argv)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:  # every rank logs: say which
+        fmt = logging.Formatter(f"[%(asctime)s rank {os.environ.get('RANK', '0')} %(name)s "
+                                "%(levelname)s] %(message)s", "%H:%M:%S")
+        for handler in logging.getLogger().handlers:
+            handler.setFormatter(fmt)
+    if args.max_kps.lower() == "none":
+        max_kps = None
+    else:
+        try:
+            max_kps = int(args.max_kps)
+        except ValueError:
+            parser.error(f"--max-kps must be an integer or 'none', not {args.max_kps!r}")
+    features: Path | str | None = args.features
+    if features is not None and str(features).endswith(".h5"):
+        features = Path(features)
+
+    def run() -> tuple[Path, Path]:
+        setup = matching_setup(args.matcher, args.conf, args.weights, args.preset,
+                               args.match_threshold, rotation_tta=args.rotation_tta,
+                               device=args.device, resize_max=args.resize_max)
+        out = main(setup.conf, args.pairs, args.images, export_dir=args.export_dir,
+                   matches=args.matches, features=features, features_ref=args.features_ref,
+                   max_error=args.max_error, cell_size=args.cell_size, max_kps=max_kps,
+                   overwrite=args.overwrite, matcher=setup.hook, num_workers=args.num_workers,
+                   device=args.device)
+        if int(os.environ.get("RANK", "0")) == 0:
+            if args.stats is not None and last_stats is not None:
+                s = last_stats
+                hio.write_json_atomic(args.stats, {**dataclasses.asdict(s), "pairs_per_s": s.pairs_per_s,
+                                                   "outside_forward": s.outside_forward})
+            print(f"features: {out[0]}\nmatches:  {out[1]}")
+        return out
+
+    return jobs.run_cli("dense", run, jobs.CLI_ERRORS + (ValueError,))
+
+
+if __name__ == "__main__":  # run the imported module's cli, not a second copy of this one
+    from sgformer_hloc.dense import cli as _cli
+
+    _cli()

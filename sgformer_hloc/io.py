@@ -514,6 +514,27 @@ class PairJournal:
         self._f = self._r = None
 
 
+class JournalSet:
+    """Read access to the journals of one run (sharded dense matching: one journal per rank);
+    each pair is read from the journal that holds it."""
+
+    def __init__(self, journals: Sequence[PairJournal]):
+        self.journals = list(journals)
+
+    def __contains__(self, pair: Pair) -> bool:
+        return any(pair in j for j in self.journals)
+
+    def read(self, name0: str, name1: str) -> tuple[dict[str, np.ndarray], dict]:
+        for journal in self.journals:
+            if (name0, name1) in journal:
+                return journal.read(name0, name1)
+        raise KeyError(f"no journal holds the pair {(name0, name1)}")
+
+    def close(self) -> None:
+        for journal in self.journals:
+            journal.close()
+
+
 def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
     """SHA-256 hex digest of a file (weights provenance)."""
     digest = hashlib.sha256()

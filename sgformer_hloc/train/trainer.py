@@ -29,8 +29,7 @@ import random
 import signal
 import time
 import warnings
-from dataclasses import dataclass, field
-from datetime import timedelta
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -40,6 +39,7 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader
 
+from .. import distributed
 from . import supervision
 from .config import load_config
 from .data import BalancedSampler, HomographyPairs, build_train_set, collate_pairs
@@ -182,44 +182,6 @@ def _load_payload(path: Path) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------
-# distributed
-# ---------------------------------------------------------------------------------------------
-@dataclass
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-    initialized_here: bool = False
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def setup_distributed(device_pref: str = "auto", timeout_min: float = 30) -> DistInfo:
-    """Read torchrun's environment; init the process group (nccl on CUDA, gloo on CPU)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() if device_pref == "auto" else device_pref == "cuda"
-    if use_cuda:
-        torch.cuda.set_device(local_rank)
-        device = torch.device("cuda", local_rank)
-    else:
-        device = torch.device("cpu")
-    info = DistInfo(rank, world, local_rank, device)
-    if world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if use_cuda else "gloo", timeout=timedelta(minutes=timeout_min))
-        info.initialized_here = True
-    return info
-
-
-# ---------------------------------------------------------------------------------------------
 # the trainer
 # ---------------------------------------------------------------------------------------------
 @dataclass
@@ -245,7 +207,7 @@ class Trainer:
         self.cfg = json.loads(json.dumps(load_config(cfg), default=str))  # plain, weights_only-safe
         c = self.cfg
         self.callbacks = list(callbacks)
-        self.dist = setup_distributed(c["device"], c["train"]["ddp_timeout_min"])
+        self.dist = distributed.setup(c["device"], c["train"]["ddp_timeout_min"])
         d = self.dist
         self.device = d.device
         self._threads_before = torch.get_num_threads()
@@ -623,8 +585,7 @@ class Trainer:
 
     def close(self) -> None:
         """Leave the process as found: process group, torch thread count."""
-        if self.dist.initialized_here and dist.is_initialized():
-            dist.destroy_process_group()
+        self.dist.close()
         torch.set_num_threads(self._threads_before)
 
 
