@@ -7,13 +7,24 @@ target <= 10 %). Prints a markdown table.
 
     python benchmarks/dense.py                      # 20 pairs, 1024 px, 2 threads
     python benchmarks/dense.py --pairs 40 --threads 4 --num-workers 2 --device cuda
+
+``--world-size N`` compares one process with N processes (``torchrun --nproc_per_node N -m
+sgformer_hloc.dense``, one torch thread each unless ``--threads``) on the same pairs, each run
+through the command line into a fresh folder (model loading and process start-up included in the
+whole-run rate)::
+
+    python benchmarks/dense.py --world-size 2 --pairs 24 --resize-max 640 --weights demo
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import math
+import os
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -59,7 +70,12 @@ def main() -> None:
     parser.add_argument("--weights", default=None)
     parser.add_argument("--device", default=None)
     parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--world-size", type=int, default=None,
+                        help="compare 1 and N processes through torchrun (threads per process: "
+                             "--threads, default 1 here)")
     args = parser.parse_args()
+    if args.world_size is not None and "--threads" not in sys.argv:
+        args.threads = 1
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     torch.set_num_threads(args.threads)
     from sgformer_hloc import confs, dense
@@ -75,6 +91,11 @@ def main() -> None:
     hio.write_pairs(root / "pairs.txt", pairs)
     logger.warning("rendered %d images in %.1f s", num_images, time.perf_counter() - t0)
 
+    if args.world_size is not None:
+        compare_world_sizes(args, root, names)
+        if tmp:
+            tmp.cleanup()
+        return
     conf = confs["sgformer_aachen"]
     conf["model"].update(weights=args.weights, preset=args.preset)
     conf["preprocessing"]["resize_max"] = args.resize_max
@@ -108,6 +129,42 @@ def main() -> None:
         print(f"| {k} | {v} |")
     if tmp:
         tmp.cleanup()
+
+
+def compare_world_sizes(args: argparse.Namespace, root: Path, names: list[str]) -> None:
+    """The same pairs through ``python -m sgformer_hloc.dense`` (with T and N x T threads) and
+    torchrun with N processes of T threads."""
+    repo = Path(__file__).resolve().parents[1]
+    n, t = args.world_size, args.threads
+    rows = []
+    for world, threads in dict.fromkeys([(1, t), (1, n * t), (n, t)]):
+        launch = [sys.executable, "-m", "sgformer_hloc.dense"] if world == 1 else [
+            sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={world}",
+            "-m", "sgformer_hloc.dense"]
+        stats_path = root / f"stats-{world}x{threads}.json"
+        cmd = launch + ["--pairs", str(root / "pairs.txt"), "--images", str(root / "images"),
+                        "--export-dir", str(root / f"out-{world}x{threads}"), "--resize-max",
+                        str(args.resize_max), "--stats", str(stats_path), "--quiet"]
+        cmd += ["--weights", args.weights] if args.weights else ["--preset", args.preset]
+        if args.num_workers is not None:
+            cmd += ["--num-workers", str(args.num_workers)]
+        if args.device:
+            cmd += ["--device", args.device]
+        env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONPATH": str(repo)}
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise SystemExit(f"{world} process(es) x {threads} thread(s) failed:\n{proc.stderr[-3000:]}")
+        rows.append((world, threads, json.loads(stats_path.read_text()), wall))
+    base = rows[0][2]["pairs_per_s"]
+    print(f"{rows[0][2]['pairs_total']} pairs, {args.size[0]} x {args.size[1]} -> {args.resize_max} px, "
+          f"weights {args.weights or args.preset + ' (random)'}\n")
+    print("| processes x torch threads | pairs/s (matching loop) | vs 1 x {t} | pairs/s (whole command, "
+          "start-up included) | wall of the command (s) |\n|---|---|---|---|---|".format(t=t))
+    for world, threads, st, wall in rows:
+        print(f"| {world} x {threads} | {st['pairs_per_s']:.3f} | {st['pairs_per_s'] / base:.2f}x | "
+              f"{st['pairs_total'] / wall:.3f} | {wall:.1f} |")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from pathlib import Path
 JOBS = {
     "demo": ("sgformer_hloc.pipelines.demo", "render a world, build a reference model, localize queries"),
     "match": ("sgformer_hloc.cli", "match two images and draw the matches"),
+    "dense": ("sgformer_hloc.dense", "hloc dense matching of a pairs file (torchrun: sharded)"),
     "hpatches": ("sgformer_hloc.pipelines.hpatches", "HPatches MMA"),
     "megadepth": ("sgformer_hloc.pipelines.megadepth", "MegaDepth-1500 relative pose"),
     "divergence": ("sgformer_hloc.pipelines.divergence", "attention-divergence indicators"),

@@ -49,10 +49,17 @@ files intact; the rerun skips the pairs already in the journal and completes the
 (conf, weights sha256, version) is stored as root attributes; a rerun with another conf or weights
 into the same files is refused.
 
+Sharding (``torchrun --nproc_per_node N -m sgformer_hloc.dense ...`` or ``main(..., world_size,
+rank)``): rank 0 plans under the run locks (stored pairs, journals, image checks) and broadcasts
+the plan; rank ``r`` matches pairs ``r, r + N, ...`` of those still to do into
+``journal.rank<r>.bin``; rank 0 merges every journal of the work folder with the single-process
+code path, so the files are those one process writes. A refusal or failure on any rank stops every
+rank with the reason; a rerun with any world size uses every journal it finds.
+
 Fault injection for tests: ``SGFORMER_DENSE_CRASH_AFTER=K`` exits hard (``os._exit``) after K pairs
 were journaled; ``SGFORMER_DENSE_CRASH_IN=journal`` exits in the middle of writing record K+1,
 ``=features`` / ``=matches`` in the middle of writing that HDF5 file, ``=commit`` between the two
-renames.
+renames; ``SGFORMER_DENSE_CRASH_RANK=r`` limits both to rank ``r`` of a sharded run.
 """
 
 from __future__ import annotations
@@ -703,6 +710,9 @@ def _plan_run(stack: ExitStack, pairs: Path, image_dir: Path, features_q: Path, 
     recover(matches_path, features_q)
 
     all_pairs = hio.unique_pairs(hio.parse_pairs(pairs))
+    if not all_pairs:
+        raise hio.PairsFileError(f"{pairs} lists no image pairs (only blank lines, comments or "
+                                 "pairs of an image with itself): nothing to match.")
     hio.check_pair_keys(all_pairs)
     ref_names: dict[str, Path] = {}
     for path in refs:

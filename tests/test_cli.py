@@ -41,3 +41,18 @@ def test_dispatcher_lists_jobs_and_rejects_unknown():
     assert res.returncode == 0 and "reconstruct" in res.stdout
     res = subprocess.run([sys.executable, "-m", "sgformer_hloc.cli", "frobnicate"], capture_output=True, text=True)
     assert res.returncode != 0 and "unknown job" in res.stderr
+
+
+def test_dense_cli_help_and_errors(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "sgformer_hloc.dense", "--help"], capture_output=True, text=True)
+    assert res.returncode == 0 and "torchrun" in res.stdout and "--max-kps" in res.stdout
+    assert "default 8192" in res.stdout  # defaults are explained
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("")
+    res = subprocess.run([sys.executable, "-m", "sgformer_hloc.cli", "dense", "--pairs", str(pairs),
+                          "--images", str(tmp_path), "--export-dir", str(tmp_path / "out"), "--preset", "tiny"],
+                         capture_output=True, text=True)
+    assert res.returncode == 1 and res.stderr.strip().splitlines()[-1].startswith("dense: error:"), res.stderr
+    res = subprocess.run([sys.executable, "-m", "sgformer_hloc.dense", "--pairs", str(pairs), "--images",
+                          str(tmp_path), "--max-kps", "many"], capture_output=True, text=True)
+    assert res.returncode == 2 and "--max-kps must be an integer or 'none'" in res.stderr
