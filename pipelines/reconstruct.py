@@ -55,7 +55,7 @@ import numpy as np
 
 import sgformer_hloc  # before pycolmap: the package binds the zlib users first (its __init__)
 import pycolmap
-from sgformer_hloc import colmap, jobs, localization, matching, retrieval, viz
+from sgformer_hloc import colmap, jobs, localization, matching, retrieval, viewgraph, viz
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
 from sgformer_hloc.errors import LocalizationError
@@ -65,6 +65,7 @@ logger = logging.getLogger("sgformer_hloc.pipelines.reconstruct")
 JOB = "reconstruct"
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".tiff")
 PAIR_STRATEGIES = ("auto", "exhaustive", "sequential", "retrieval")
+PAIR_FILTERS = ("rotations", "none")
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "frames.bin", "rigs.bin")
 
 
@@ -411,6 +412,39 @@ def _first_pair(rec: pycolmap.Reconstruction, candidates: Sequence[tuple[int, in
     return next(((a, b) for a, b, _ in candidates if a in reg and b in reg), (-1, -1))
 
 
+def filter_pairs(database: Path, verified: viewgraph.Verified, image_dir: Path, sfm_dir: Path,
+                 num_images: int, seed: int = 0, num_threads: int = 1,
+                 mapper: Mapping | None = None) -> dict:
+    """The rotation-consensus pair filter (:mod:`sgformer_hloc.viewgraph`): drops, in the database,
+    the verified pairs whose relative rotation disagrees with the consensus of the view graph.
+
+    Images without EXIF focal length get the median focal length of a first mapping (one attempt,
+    thrown away afterwards); if that maps nothing, COLMAP's prior (1.2 x the longest side)."""
+    t0 = time.perf_counter()
+    focal_ratio, source = None, "database cameras (EXIF or --camera-params)"
+    if any(not c.has_prior_focal_length for c in verified.cameras.values()):
+        try:
+            first, _ = incremental_mapping(database, image_dir, sfm_dir / "calibration", num_images,
+                                           seed, 1, num_threads, mapper)
+            focal_ratio, source = viewgraph.focal_ratio_from_model(first), "first mapping (median)"
+        except ReconstructionError:
+            focal_ratio, source = None, "COLMAP's prior (no first model)"
+        shutil.rmtree(sfm_dir / "calibration", ignore_errors=True)
+    edges = viewgraph.relative_rotations(verified, focal_ratio=focal_ratio, seed=seed)
+    cons = viewgraph.rotation_consensus(edges, seed=seed)
+    viewgraph.drop_pairs(database, cons.dropped)
+    name = verified.names
+    info = {"method": "rotations", "threshold_deg": viewgraph.THRESHOLD_DEG,
+            "focal_ratio": focal_ratio, "focal_source": source, "pairs_verified": len(edges),
+            "pairs_kept": len(cons.kept), "pairs_dropped": len(cons.dropped),
+            "dropped": sorted([name[a], name[b]] for a, b in cons.dropped),
+            "seconds": time.perf_counter() - t0}
+    logger.info("Pair filter (rotation consensus, %.0f deg): kept %d of %d verified pairs%s.",
+                viewgraph.THRESHOLD_DEG, len(cons.kept), len(edges),
+                f", focal {focal_ratio:.2f} x the longest side from the {source}" if focal_ratio else "")
+    return info
+
+
 def write_model(rec: pycolmap.Reconstruction, sfm_dir: Path) -> None:
     for name in MODEL_FILES:
         if (sfm_dir / name).exists():
@@ -437,6 +471,13 @@ def summary_markdown(s: dict) -> str:
             ("mapping attempts", f"{len(s['attempts'])} (of at most {s['max_attempts']})"),
             ("pairs", f"{s['num_pairs']} ({s['pairs']})"), ("matcher", s["matcher"]),
             ("time (s)", f"{s['seconds']:.1f}")]
+    pf, fc = s.get("pair_filter"), s.get("fold_check")
+    rows.insert(-1, ("pair filter", "none" if not pf else
+                     f"rotation consensus: kept {pf['pairs_kept']} of {pf['pairs_verified']} verified pairs"))
+    if fc is not None:
+        rows.insert(-1, ("fold check (no reference needed)",
+                         f"{len(fc['suspected'])} suspected: {', '.join(fc['suspected'][:8])}" if fc["suspected"]
+                         else f"no suspected fold ({fc['pairs_checked']} pairs checked)"))
     ce = s.get("camera_errors") or {}
     if "centre_error" in ce:
         rows += [("camera centre error, median / max", f"{ce['centre_error']['median']:.4g} / "
@@ -462,9 +503,11 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
          camera_params: str | None = None, reference: str | Path | None = None, rotation_tta: bool = False, seed: int = 0,
          max_attempts: int = 3, num_threads: int = 1, max_kps: int = 8192,
          mapper: Mapping | None = None, overwrite: bool = False, resize_max: int | None = None,
-         setup: matching.MatchingSetup | None = None) -> dict:
+         setup: matching.MatchingSetup | None = None, pair_filter: str = "rotations") -> dict:
     """SfM of a photo folder; returns the summary dict (also ``summary.json``)."""
     t_start = time.perf_counter()
+    if pair_filter not in PAIR_FILTERS:
+        raise ReconstructionError(f"--pair-filter must be one of {PAIR_FILTERS}, not {pair_filter!r}")
     image_dir, sfm_dir = Path(images), Path(outputs)
     names = list_images(image_dir, image_list)
     sfm_dir.mkdir(parents=True, exist_ok=True)
@@ -479,6 +522,9 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
                                      exhaustive_max, seed)
     pairs_path = sfm_dir / f"pairs-{strategy}.txt"
     hio.write_pairs(pairs_path, pair_list)
+    if camera_mode == "auto":
+        camera_mode, why = colmap.auto_camera_mode(image_dir, names)
+        logger.info("Camera mode auto -> %s (%s).", camera_mode, why)
     logger.info("%d images, %d pairs (%s), matcher %s.", len(names), len(pair_list), strategy, label)
 
     database = sfm_dir / "database.db"
@@ -493,7 +539,8 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
              "pairs_sha256": hashlib.sha256(pairs_path.read_bytes()).hexdigest(),
              "matcher": label, "matches_fingerprint": fingerprint, "camera_mode": camera_mode,
              "camera_model": camera_model, "camera_params": camera_params, "seed": seed, "max_attempts": max_attempts,
-             "num_threads": num_threads, "mapper": dict(mapper or {}), "version": sgformer_hloc.__version__}
+             "num_threads": num_threads, "mapper": dict(mapper or {}), "pair_filter": pair_filter,
+             "version": sgformer_hloc.__version__}
     summary_path = sfm_dir / "summary.json"
     reused = False
     if not overwrite and summary_path.exists() and all((sfm_dir / f).exists() for f in MODEL_FILES[:3]):
@@ -504,7 +551,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
             reused = False
     if reused:
         rec = pycolmap.Reconstruction(str(sfm_dir))
-        attempts = old["attempts"]
+        attempts, filtered, folds = old["attempts"], old.get("pair_filter"), old.get("fold_check")
         logger.info("Reusing the model in %s (same inputs; --overwrite to redo).", sfm_dir)
     else:
         t0 = time.perf_counter()
@@ -515,14 +562,25 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
             database_sift(database, image_dir, names, pairs_path, camera_mode, camera_model, seed,
                           camera_params=camera_params)
         t_db = time.perf_counter() - t0
+        verified = viewgraph.read_verified(database)
+        filtered = None
+        if pair_filter == "rotations":
+            filtered = filter_pairs(database, verified, image_dir, sfm_dir, len(names), seed,
+                                    num_threads, mapper)
         rec, attempts = incremental_mapping(database, image_dir, sfm_dir, len(names), seed,
                                             max_attempts, num_threads, mapper)
         write_model(rec, sfm_dir)
+        folds = viewgraph.fold_check(rec, verified, seed=seed)
+        if folds["suspected"]:
+            logger.warning("Fold check: %d registered image(s) disagree with most of their verified "
+                           "pairs' rotations (suspected folds): %s", len(folds["suspected"]),
+                           folds["suspected"][:20])
         logger.info("Database and verification: %.1f s; mapping: %.1f s.", t_db,
                     sum(a["seconds"] for a in attempts))
     summary = {"job": JOB, "version": sgformer_hloc.__version__, "inputs": stamp, "matcher": label,
                "pairs": strategy, "num_pairs": len(pair_list), **summarize(rec, names),
                "attempts": attempts, "max_attempts": max_attempts, "reused": reused,
+               "pair_filter": filtered, "fold_check": folds,
                "model": str(sfm_dir), "features": str(features) if features else None,
                "matches": str(matches) if matches else None}
     if setup is not None and isinstance(setup.hook, matching.RotationTTA):
@@ -581,11 +639,17 @@ def cli(argv: list[str] | None = None) -> dict:
     g.add_argument("--loop", action="store_true", help="sequential: close the ring (last with first)")
     g = parser.add_argument_group("mapping")
     g.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
-                   help="COLMAP camera sharing (default: auto: same size and EXIF -> one camera)")
+                   help="COLMAP camera sharing (default: auto: one camera per folder when its images "
+                        "share a size and have no EXIF focal length, else COLMAP's auto, one camera "
+                        "per image with its EXIF prior)")
     g.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model (default: SIMPLE_RADIAL)")
     g.add_argument("--camera-params", default=None,
                    help="prior intrinsics 'p1,p2,...' of --camera-model (e.g. 'f,cx,cy' for "
                         "SIMPLE_PINHOLE; refined by bundle adjustment; default: from EXIF or 1.2 x max side)")
+    g.add_argument("--pair-filter", choices=PAIR_FILTERS, default="rotations",
+                   help="rotations (default): before mapping, drop the verified pairs whose relative "
+                        "rotation disagrees with the consensus of all pairs (wrong pairs of symmetric "
+                        "scenes that fold the model); none: map every verified pair")
     g.add_argument("--seed", type=int, default=0, help="seed of RANSAC and mapping (default: 0)")
     g.add_argument("--max-attempts", type=int, default=3,
                    help="mapping attempts from different initial pairs while images are missing (default: 3)")
@@ -604,7 +668,7 @@ def cli(argv: list[str] | None = None) -> dict:
                     args.image_list, args.camera_mode, args.camera_model, args.camera_params,
                     args.reference,
                     args.rotation_tta, args.seed, args.max_attempts, args.num_threads, args.max_kps,
-                    overwrite=args.overwrite, resize_max=args.resize_max)
+                    overwrite=args.overwrite, resize_max=args.resize_max, pair_filter=args.pair_filter)
 
     summary = jobs.run_cli(JOB, run)
     print(summary["table"])

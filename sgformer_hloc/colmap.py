@@ -111,6 +111,34 @@ def import_images(database_path: str | Path, image_dir: str | Path,
     return get_image_ids(database_path)
 
 
+def auto_camera_mode(image_dir: str | Path, names: Sequence[str]) -> tuple[str, str]:
+    """The camera sharing that ``camera_mode="auto"`` means for these images: ``per_folder`` when
+    every folder holds images of one size without an EXIF focal length, else COLMAP's ``auto``.
+
+    COLMAP's own AUTO gives such images one camera each, with the focal prior 1.2 x the longest
+    side refined per image; on a folder from one camera (a dataset export, video frames) that
+    leaves each focal length weakly constrained (Middlebury temple, 16 views without EXIF: per-image
+    focal lengths from 295 to 8000 px after mapping, rotation errors up to 12 deg; one shared camera:
+    at most 2.1 deg). Returns the mode and the reason, for the log."""
+    from PIL import Image
+
+    folders: dict[str, set[tuple[int, int]]] = {}
+    for name in names:
+        try:
+            with Image.open(Path(image_dir, name)) as im:
+                exif = im.getexif().get_ifd(0x8769)  # the Exif sub-IFD
+                size = im.size
+        except OSError:
+            return "auto", f"{name} could not be read"
+        if exif.get(37386) or exif.get(41989):  # FocalLength, FocalLengthIn35mmFilm
+            return "auto", f"{name} has an EXIF focal length"
+        folders.setdefault(str(Path(name).parent), set()).add(size)
+    mixed = [f for f, sizes in folders.items() if len(sizes) > 1]
+    if mixed:
+        return "auto", f"folder {mixed[0]!r} mixes image sizes"
+    return "per_folder", "no EXIF focal length, one image size per folder: one camera per folder"
+
+
 def get_image_ids(database_path: str | Path) -> dict[str, int]:
     """{image name: image_id} of a database."""
     with open_database(database_path) as db:
@@ -423,6 +451,6 @@ def write_poses(poses: dict[str, pycolmap.Rigid3d], path: str | Path,
 
 __all__ = ["open_database", "create_empty_db", "create_db_from_model", "import_images",
            "get_image_ids", "import_features", "read_matches", "import_matches", "verify_ransac",
-           "verify_with_poses", "epipolar_errors", "fix_undefined_two_view_geometries",
+           "verify_with_poses", "auto_camera_mode", "epipolar_errors", "fix_undefined_two_view_geometries",
            "triangulate", "triangulation_from_reference", "query_2d3d", "localize",
            "write_poses", "CALIBRATED"]

@@ -1,0 +1,294 @@
+"""View-graph checks of SfM that look at many pairs at once: relative rotations of the verified
+pairs, a shared focal length from them, the rotation-consensus pair filter, and the fold check.
+
+Why: on symmetric, texture-poor scenes (Middlebury temple) dense matches between views from
+opposite sides pass RANSAC (inlier ratios 0.2-0.45) with two-view geometry that is self-consistent
+but wrong; incremental mapping then folds the model, registering every view at a wrong pose. One
+pair cannot tell, but the graph can: the relative rotations of the true pairs compose into one set
+of camera orientations, the wrong ones disagree with it. The temple's wrong pairs also have far
+fewer inliers than its true neighbours (all above 400 inliers are true), so the consensus that
+carries the most inliers is the true one.
+
+- :func:`relative_rotations`: for every verified pair of a COLMAP database, the rotation of the
+  essential matrix of its inlier matches (OpenCV RANSAC + cheirality), with the cameras' focal
+  length, or, for cameras without a prior focal length (no EXIF), the median focal length that a
+  first mapping's bundle adjustment found (:func:`focal_ratio_from_model`).
+- :func:`rotation_consensus`: RANSAC over spanning trees of the view graph. Each hypothesis (the
+  maximum-inlier spanning tree, then random inlier-weighted ones, seeded) chains relative rotations
+  into absolute ones; its score is the inlier count of the pairs whose rotation agrees within
+  ``threshold_deg``; the best is refined by robust rotation averaging. Pairs outside the consensus
+  are dropped before mapping (:func:`drop_pairs`).
+- :func:`fold_check`: after mapping, the share of each registered camera's verified pairs (by
+  inliers) whose two-view rotation agrees with the model; a camera that disagrees with the
+  majority of its pairs is reported as a suspected fold.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from . import colmap
+
+logger = logging.getLogger(__name__)
+
+#: agreement threshold between a pair's rotation and the graph's (deg). The temple's true pairs
+#: agree within 2-17 deg with an estimated focal length, its wrong ones disagree by 45-180 deg.
+THRESHOLD_DEG = 20.0
+#: pairs with fewer verified inliers get no rotation (too few for a stable essential matrix)
+MIN_INLIERS = 15
+
+
+@dataclass
+class Edge:
+    """A verified pair: image ids, inliers, relative rotation ``R`` (cam1 <- cam0) or None."""
+
+    id0: int
+    id1: int
+    inliers: int
+    R: np.ndarray | None = None
+    ransac_inliers: int = 0
+
+
+@dataclass
+class Consensus:
+    """What :func:`rotation_consensus` found."""
+
+    rotations: dict[int, np.ndarray]  # absolute rotations (world -> camera) of the consensus
+    kept: list[tuple[int, int]]
+    dropped: list[tuple[int, int]]
+    residuals: dict[tuple[int, int], float] = field(default_factory=dict)
+    hypotheses: int = 0
+
+
+def _angle(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def _project_so3(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1, 1, -1]) @ Vt
+    return R
+
+
+@dataclass
+class Verified:
+    """The verified pairs of a COLMAP database, read once (before any pair is dropped)."""
+
+    cameras: dict[int, pycolmap.Camera]
+    images: dict[int, int]  # image id -> camera id
+    names: dict[int, str]
+    keypoints: dict[int, np.ndarray]  # COLMAP frame (pixel centres at +0.5)
+    geoms: list[tuple[int, int, pycolmap.TwoViewGeometry]]
+
+
+def read_verified(database: Path) -> Verified:
+    """Cameras, images, keypoints and verified two-view geometries of ``database``."""
+    with colmap.open_database(database) as db:
+        cameras = {c.camera_id: c for c in db.read_all_cameras()}
+        all_images = db.read_all_images()
+        keypoints = {im.image_id: np.asarray(db.read_keypoints(im.image_id))[:, :2].astype(np.float64)
+                     for im in all_images}
+        pair_ids, geoms = db.read_two_view_geometries()
+    out = []
+    for pid, g in zip(pair_ids, geoms):
+        if g.config in (colmap.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE):
+            continue
+        if len(g.inlier_matches) == 0:
+            continue
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        out.append((int(a), int(b), g))
+    return Verified(cameras, {im.image_id: im.camera_id for im in all_images},
+                    {im.image_id: im.name for im in all_images}, keypoints, out)
+
+
+def focal_ratio_from_model(rec: pycolmap.Reconstruction) -> float | None:
+    """Median focal length / longest image side over a model's registered images.
+
+    Bundle adjustment refines each camera's focal length; even in a folded model most cameras end
+    near the true value (Middlebury temple: median 2.29 against the true 2.37, a few diverged to
+    0.5 or 8000), so the median is a focal prior for images without EXIF. (A focal length from the
+    pairs' fundamental matrices alone is ill-conditioned for such narrow fields of view.)"""
+    vals = []
+    for i in rec.reg_image_ids():
+        cam = rec.cameras[rec.images[i].camera_id]
+        vals.append(cam.mean_focal_length() / max(cam.width, cam.height))
+    return float(np.median(vals)) if vals else None
+
+
+def _normalized(camera: pycolmap.Camera, pts: np.ndarray, focal: float | None) -> np.ndarray:
+    if focal is None:
+        return np.asarray(camera.cam_from_img(pts), dtype=np.float64)
+    return (pts - [camera.principal_point_x, camera.principal_point_y]) / focal
+
+
+def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera] | None = None,
+                       focal_ratio: float | None = None, seed: int = 0,
+                       threshold_px: float = 2.0) -> list[Edge]:
+    """Relative rotations of every verified pair.
+
+    Cameras: ``cameras`` (a model's refined ones, for :func:`fold_check`, distortion included) or
+    the database's; a database camera without a prior focal length (no EXIF) gets
+    ``focal_ratio`` x its longest side when given (:func:`focal_ratio_from_model`)."""
+    given = cameras is not None
+    cameras = dict(cameras) if given else verified.cameras
+    images, keypoints, geoms = verified.images, verified.keypoints, verified.geoms
+    cv2.setRNGSeed(int(seed))
+    edges = []
+    for a, b, g in geoms:
+        inl = np.asarray(g.inlier_matches)
+        edge = Edge(a, b, len(inl))
+        edges.append(edge)
+        if len(inl) < MIN_INLIERS or images[a] not in cameras or images[b] not in cameras:
+            continue
+        ca, cb = cameras[images[a]], cameras[images[b]]
+        fa, fb = (None if given or c.has_prior_focal_length or focal_ratio is None
+                  else focal_ratio * max(c.width, c.height) for c in (ca, cb))
+        pa = _normalized(ca, keypoints[a][inl[:, 0]], fa)
+        pb = _normalized(cb, keypoints[b][inl[:, 1]], fb)
+        scale = (fa or ca.mean_focal_length()) + (fb or cb.mean_focal_length())
+        if not (np.isfinite(pa).all() and np.isfinite(pb).all()):
+            continue
+        try:
+            E, mask = cv2.findEssentialMat(pa, pb, np.eye(3), cv2.RANSAC, 0.999, 2 * threshold_px / scale)
+        except cv2.error:  # degenerate input (e.g. a diverged camera of a folded model)
+            continue
+        if E is None or E.shape != (3, 3):
+            continue
+        n, R, _, _ = cv2.recoverPose(E, pa, pb, np.eye(3), mask=mask)
+        if n >= MIN_INLIERS:
+            edge.R, edge.ransac_inliers = R, int(n)
+    return edges
+
+
+def _spanning_forest(nodes: Sequence[int], edges: Sequence[Edge], weights: np.ndarray) -> list[int]:
+    """Kruskal on descending weights; indices of the forest's edges."""
+    parent = {n: n for n in nodes}
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+    chosen = []
+    for k in np.argsort(-weights, kind="stable"):
+        ra, rb = find(edges[k].id0), find(edges[k].id1)
+        if ra != rb:
+            parent[ra] = rb
+            chosen.append(int(k))
+    return chosen
+
+
+def _chain(nodes: Sequence[int], edges: Sequence[Edge], tree: Sequence[int]) -> dict[int, np.ndarray]:
+    """Absolute rotations from a spanning forest (one root per component, identity)."""
+    adj: dict[int, list[tuple[int, np.ndarray]]] = {n: [] for n in nodes}
+    for k in tree:
+        e = edges[k]
+        adj[e.id0].append((e.id1, e.R))
+        adj[e.id1].append((e.id0, e.R.T))
+    rot: dict[int, np.ndarray] = {}
+    for root in nodes:
+        if root in rot:
+            continue
+        rot[root] = np.eye(3)
+        stack = [root]
+        while stack:
+            i = stack.pop()
+            for j, R_ji in adj[i]:
+                if j not in rot:
+                    rot[j] = R_ji @ rot[i]
+                    stack.append(j)
+    return rot
+
+
+def _residuals(edges: Sequence[Edge], rot: Mapping[int, np.ndarray]) -> np.ndarray:
+    return np.array([_angle(e.R @ rot[e.id0] @ rot[e.id1].T) for e in edges])
+
+
+def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_DEG,
+                       num_hypotheses: int = 100, seed: int = 0) -> Consensus:
+    """The set of pairs whose rotations agree with one orientation per camera, carrying the most
+    inliers (RANSAC over spanning trees, then robust rotation averaging on the consensus).
+
+    Pairs without a rotation are dropped. Components of the view graph are handled together (a
+    spanning forest); the score only counts pairs inside a component."""
+    usable = [e for e in edges if e.R is not None]
+    no_rotation = [(e.id0, e.id1) for e in edges if e.R is None]
+    if not usable:
+        return Consensus({}, [], no_rotation)
+    nodes = sorted({e.id0 for e in usable} | {e.id1 for e in usable})
+    w = np.array([e.inliers for e in usable], dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    best_rot, best_score = None, -1.0
+    for h in range(max(1, num_hypotheses)):
+        # hypothesis 0: the maximum-inlier tree; then trees drawn with log-inlier + Gumbel weights
+        weights = w if h == 0 else np.log(w) + rng.gumbel(size=len(w))
+        rot = _chain(nodes, usable, _spanning_forest(nodes, usable, weights))
+        score = float(w[_residuals(usable, rot) < threshold_deg].sum())
+        if score > best_score:
+            best_rot, best_score = rot, score
+    rot = best_rot
+    for _ in range(10):  # refine: inlier-weighted chordal averaging over the consensus pairs
+        inl = _residuals(usable, rot) < threshold_deg
+        new = {}
+        for n in nodes:
+            acc = np.zeros((3, 3))
+            for e, ok, wk in zip(usable, inl, w):
+                if not ok:
+                    continue
+                if e.id1 == n:
+                    acc += wk * (e.R @ rot[e.id0])
+                elif e.id0 == n:
+                    acc += wk * (e.R.T @ rot[e.id1])
+            new[n] = _project_so3(acc) if acc.any() else rot[n]
+        rot = new
+    res = _residuals(usable, rot)
+    kept = [(e.id0, e.id1) for e, r in zip(usable, res) if r < threshold_deg]
+    dropped = [(e.id0, e.id1) for e, r in zip(usable, res) if r >= threshold_deg] + no_rotation
+    return Consensus(rot, kept, dropped, {(e.id0, e.id1): float(r) for e, r in zip(usable, res)},
+                     max(1, num_hypotheses))
+
+
+def drop_pairs(database: Path, pairs: Sequence[tuple[int, int]]) -> None:
+    """Remove the two-view geometries of ``pairs`` (the raw matches stay) so mapping ignores them."""
+    with colmap.open_database(database) as db:
+        for a, b in pairs:
+            if db.exists_two_view_geometry(a, b):
+                db.delete_two_view_geometry(a, b)
+
+
+def fold_check(rec: pycolmap.Reconstruction, verified: Verified, threshold_deg: float = THRESHOLD_DEG,
+               min_agreement: float = 0.5, seed: int = 0) -> dict:
+    """Cameras whose model pose disagrees with most of their verified pairs (weighted by inliers).
+
+    Uses every verified pair (``verified``, read before any pair filter) whose images are both
+    registered, the two-view rotations recomputed with the model's cameras. Returns
+    ``{"suspected": [names], "agreement": {name: share}, "pairs_checked": n, ...}``."""
+    reg = {i: rec.images[i] for i in rec.reg_image_ids()}
+    cams = {c: rec.cameras[c] for c in rec.cameras}
+    edges = relative_rotations(verified, cameras=cams, seed=seed)
+    agree: dict[int, float] = {}
+    total: dict[int, float] = {}
+    checked = 0
+    for e in edges:
+        if e.R is None or e.id0 not in reg or e.id1 not in reg:
+            continue
+        R0 = np.asarray(reg[e.id0].cam_from_world().rotation.matrix())
+        R1 = np.asarray(reg[e.id1].cam_from_world().rotation.matrix())
+        ok = _angle(e.R @ R0 @ R1.T) < threshold_deg
+        checked += 1
+        for i in (e.id0, e.id1):
+            total[i] = total.get(i, 0.0) + e.inliers
+            agree[i] = agree.get(i, 0.0) + (e.inliers if ok else 0.0)
+    share = {reg[i].name: agree[i] / total[i] for i in total}
+    suspected = sorted(n for n, s in share.items() if s < min_agreement)
+    return {"suspected": suspected, "agreement": dict(sorted(share.items())), "pairs_checked": checked,
+            "threshold_deg": threshold_deg, "min_agreement": min_agreement}
