@@ -43,6 +43,10 @@ logger = logging.getLogger(__name__)
 THRESHOLD_DEG = 20.0
 #: pairs with fewer verified inliers get no rotation (too few for a stable essential matrix)
 MIN_INLIERS = 15
+#: two-view configurations whose rotation an essential matrix cannot give reliably: a homography
+#: explains the matches (one plane: the decomposition is ambiguous; or no baseline)
+NO_ROTATION = (pycolmap.TwoViewGeometryConfiguration.PLANAR, pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
+               pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC)
 
 
 @dataclass
@@ -121,7 +125,8 @@ def focal_ratio_from_model(rec: pycolmap.Reconstruction) -> float | None:
     for i in rec.reg_image_ids():
         cam = rec.cameras[rec.images[i].camera_id]
         vals.append(cam.mean_focal_length() / max(cam.width, cam.height))
-    return float(np.median(vals)) if vals else None
+    # 3 digits: bundle adjustment's last digits vary between runs, and the pair filter must not
+    return float(round(np.median(vals), 3)) if vals else None
 
 
 def _normalized(camera: pycolmap.Camera, pts: np.ndarray, focal: float | None) -> np.ndarray:
@@ -147,7 +152,8 @@ def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera
         inl = np.asarray(g.inlier_matches)
         edge = Edge(a, b, len(inl))
         edges.append(edge)
-        if len(inl) < MIN_INLIERS or images[a] not in cameras or images[b] not in cameras:
+        if len(inl) < MIN_INLIERS or g.config in NO_ROTATION or images[a] not in cameras \
+                or images[b] not in cameras:
             continue
         ca, cb = cameras[images[a]], cameras[images[b]]
         fa, fb = (None if given or c.has_prior_focal_length or focal_ratio is None
@@ -218,12 +224,13 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
     """The set of pairs whose rotations agree with one orientation per camera, carrying the most
     inliers (RANSAC over spanning trees, then robust rotation averaging on the consensus).
 
-    Pairs without a rotation are dropped. Components of the view graph are handled together (a
-    spanning forest); the score only counts pairs inside a component."""
+    Pairs without a rotation (planar, too few inliers) are kept: the filter cannot judge them.
+    Components of the view graph are handled together (a spanning forest); the score only counts
+    pairs inside a component."""
     usable = [e for e in edges if e.R is not None]
     no_rotation = [(e.id0, e.id1) for e in edges if e.R is None]
     if not usable:
-        return Consensus({}, [], no_rotation)
+        return Consensus({}, no_rotation, [])
     nodes = sorted({e.id0 for e in usable} | {e.id1 for e in usable})
     w = np.array([e.inliers for e in usable], dtype=np.float64)
     rng = np.random.default_rng(seed)
@@ -251,8 +258,8 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
             new[n] = _project_so3(acc) if acc.any() else rot[n]
         rot = new
     res = _residuals(usable, rot)
-    kept = [(e.id0, e.id1) for e, r in zip(usable, res) if r < threshold_deg]
-    dropped = [(e.id0, e.id1) for e, r in zip(usable, res) if r >= threshold_deg] + no_rotation
+    kept = [(e.id0, e.id1) for e, r in zip(usable, res) if r < threshold_deg] + no_rotation
+    dropped = [(e.id0, e.id1) for e, r in zip(usable, res) if r >= threshold_deg]
     return Consensus(rot, kept, dropped, {(e.id0, e.id1): float(r) for e, r in zip(usable, res)},
                      max(1, num_hypotheses))
 

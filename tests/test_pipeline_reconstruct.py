@@ -174,14 +174,17 @@ def _real(images, out, reference, matcher, **kw):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not TEMPLE.is_dir(), reason="../shared/data/middlebury_temple is absent")
-@pytest.mark.parametrize("matcher", ["sift"] + ([pytest.param("sgformer", marks=pytest.mark.xfail(
-    strict=True, reason="the tiny demo weights' exhaustive-pair matches fold the symmetric temple ring "
-                        "(median rotation error 50 deg, README)"))] if HAS_WEIGHTS else []))
+@pytest.mark.parametrize("matcher", ["sift"] + (["sgformer"] if HAS_WEIGHTS else []))
 def test_middlebury_temple(tmp_path, matcher):
+    """Exhaustive pairs: SIFT's bar is 13/16 at 1.1 / 1.3 deg; SGFormer's matches between opposite
+    sides of the symmetric temple folded the model (16/16 at a median 50 deg) until the rotation
+    pair filter; with it, measured 16/16 at 1.4 / 2.1 deg (README)."""
     kw = {"rotation_tta": True} if matcher == "sgformer" else {}
-    s = _real(TEMPLE, tmp_path, TEMPLE / "templeSR_par.txt", matcher, **kw)
-    assert s["num_reg_images"] >= 8 and s["num_points3D"] > 200
-    assert s["camera_errors"]["rotation_error_deg"]["median"] < 5.0
+    s = _real(TEMPLE, tmp_path, TEMPLE / "templeSR_par.txt", matcher, pairs="exhaustive", **kw)
+    assert s["num_reg_images"] >= 13 and s["num_points3D"] > 200
+    assert s["camera_errors"]["rotation_error_deg"]["median"] < 3.0
+    assert s["camera_errors"]["rotation_error_deg"]["max"] < 10.0
+    assert not s["fold_check"]["suspected"]
 
 
 @pytest.mark.slow
