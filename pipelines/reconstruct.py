@@ -15,7 +15,14 @@ Steps:
    :func:`sgformer_hloc.dense.main` with conf ``sgformer`` (1 px cells, <= 8192 keypoints per
    image); keypoints and matches are imported into a COLMAP database. ``--matcher sift``: the
    classical baseline, pycolmap's own SIFT extraction + matching on the same pairs.
-3. **Verification**: ``pycolmap.verify_matches`` (RANSAC, seeded).
+3. **Verification**: ``pycolmap.verify_matches`` (RANSAC, seeded). Cameras: ``--camera-mode auto``
+   (default) gives each folder of same-size images without EXIF focal length one shared camera
+   (COLMAP's own auto would give each image its own, weakly constrained focal length).
+3b. **Pair filter** (``--pair-filter rotations``, default; :mod:`sgformer_hloc.viewgraph`): the
+   relative rotations of all verified pairs are checked against each other (RANSAC over spanning
+   trees of the view graph, inlier-weighted, then rotation averaging), and the pairs that disagree
+   with the consensus by more than 20 deg are dropped before mapping. Without EXIF, the focal length
+   for these rotations is the median of a first mapping's (>= 3 images). Planar pairs are not judged.
 4. **Mapping**: ``pycolmap.incremental_mapping`` with ``num_threads=1`` and the seed everywhere
    (mapper, triangulator), so the same input gives the same model. If the largest model misses
    images, mapping is retried from other initial pairs (the verified pairs with most inliers, up to
@@ -23,6 +30,9 @@ Steps:
    images, then points) is kept; the summary says how many attempts it took. Sets under 10
    images keep two-view tracks (COLMAP ignores them by default), without which a small set's
    initial pair has too few points and COLMAP discards it.
+4b. **Fold check** (no reference needed): each registered camera's share of its verified pairs (by
+   inliers, filtered or not) whose two-view rotation agrees with the model; below one half, the
+   camera is reported as a suspected fold (log warning, ``summary.json`` ``fold_check``).
 5. **Outputs** in OUT: the model (``cameras/images/points3D/frames/rigs.bin``), ``database.db``,
    ``summary.json`` and ``summary.md`` (registered images, points, mean track length, mean
    reprojection error, attempts, timings), ``model_top.png`` (points and cameras seen from above:
@@ -419,14 +429,18 @@ def filter_pairs(database: Path, verified: viewgraph.Verified, image_dir: Path, 
     the verified pairs whose relative rotation disagrees with the consensus of the view graph.
 
     Images without EXIF focal length get the median focal length of a first mapping (one attempt,
-    thrown away afterwards); if that maps nothing, COLMAP's prior (1.2 x the longest side)."""
+    thrown away afterwards); if that maps fewer than 3 images, COLMAP's prior (1.2 x the longest
+    side)."""
     t0 = time.perf_counter()
     focal_ratio, source = None, "database cameras (EXIF or --camera-params)"
     if any(not c.has_prior_focal_length for c in verified.cameras.values()):
         try:
             first, _ = incremental_mapping(database, image_dir, sfm_dir / "calibration", num_images,
                                            seed, 1, num_threads, mapper)
-            focal_ratio, source = viewgraph.focal_ratio_from_model(first), "first mapping (median)"
+            if first.num_reg_images() >= 3:  # two views leave the focal length to the prior
+                focal_ratio, source = viewgraph.focal_ratio_from_model(first), "first mapping (median)"
+            else:
+                source = "COLMAP's prior (first model of 2 images)"
         except ReconstructionError:
             focal_ratio, source = None, "COLMAP's prior (no first model)"
         shutil.rmtree(sfm_dir / "calibration", ignore_errors=True)

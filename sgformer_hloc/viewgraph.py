@@ -176,21 +176,19 @@ def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera
 
 
 def _spanning_forest(nodes: Sequence[int], edges: Sequence[Edge], weights: np.ndarray) -> list[int]:
-    """Kruskal on descending weights; indices of the forest's edges."""
-    parent = {n: n for n in nodes}
+    """Indices of the edges of a maximum-weight spanning forest (scipy's minimum spanning tree of
+    the weights turned into positive costs in reverse order)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import minimum_spanning_tree
 
-    def find(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-    chosen = []
-    for k in np.argsort(-weights, kind="stable"):
-        ra, rb = find(edges[k].id0), find(edges[k].id1)
-        if ra != rb:
-            parent[ra] = rb
-            chosen.append(int(k))
-    return chosen
+    index = {n: k for k, n in enumerate(nodes)}
+    rank = np.empty(len(edges))
+    rank[np.argsort(-np.asarray(weights), kind="stable")] = np.arange(1, len(edges) + 1)
+    rows = [index[e.id0] for e in edges]
+    cols = [index[e.id1] for e in edges]
+    tree = minimum_spanning_tree(coo_matrix((rank, (rows, cols)), shape=(len(nodes),) * 2)).tocoo()
+    by_cost = {int(r): k for k, r in enumerate(rank)}
+    return [by_cost[int(c)] for c in tree.data]
 
 
 def _chain(nodes: Sequence[int], edges: Sequence[Edge], tree: Sequence[int]) -> dict[int, np.ndarray]:
