@@ -422,35 +422,58 @@ def _first_pair(rec: pycolmap.Reconstruction, candidates: Sequence[tuple[int, in
     return next(((a, b) for a, b, _ in candidates if a in reg and b in reg), (-1, -1))
 
 
+def _calibration_focal(database: Path, image_dir: Path, work: Path, num_images: int, seed: int,
+                       num_threads: int, mapper: Mapping | None) -> float | None:
+    """Median focal ratio of one mapping attempt on ``database`` (None under 3 images); ``work``
+    is removed afterwards."""
+    try:
+        model, _ = incremental_mapping(database, image_dir, work, num_images, seed, 1, num_threads, mapper)
+        return viewgraph.focal_ratio_from_model(model) if model.num_reg_images() >= 3 else None
+    except ReconstructionError:
+        return None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
 def filter_pairs(database: Path, verified: viewgraph.Verified, image_dir: Path, sfm_dir: Path,
                  num_images: int, seed: int = 0, num_threads: int = 1,
                  mapper: Mapping | None = None) -> dict:
     """The rotation-consensus pair filter (:mod:`sgformer_hloc.viewgraph`): drops, in the database,
     the verified pairs whose relative rotation disagrees with the consensus of the view graph.
 
-    Images without EXIF focal length get the median focal length of a first mapping (one attempt,
-    thrown away afterwards); if that maps fewer than 3 images, COLMAP's prior (1.2 x the longest
-    side)."""
+    Images without EXIF focal length: the focal length of the rotations is the median of a first
+    mapping's (one attempt on all pairs), then, refined, of a second mapping on the pairs that a
+    first filter kept (a folded first model can be far off: rendered symmetric object, 1.61 against
+    the true 1.07 x the longest side). A mapping of fewer than 3 images leaves COLMAP's prior
+    (1.2 x the longest side). The mappings run on copies of the database and are thrown away."""
     t0 = time.perf_counter()
     focal_ratio, source = None, "database cameras (EXIF or --camera-params)"
+    rounds = []
     if any(not c.has_prior_focal_length for c in verified.cameras.values()):
-        try:
-            first, _ = incremental_mapping(database, image_dir, sfm_dir / "calibration", num_images,
-                                           seed, 1, num_threads, mapper)
-            if first.num_reg_images() >= 3:  # two views leave the focal length to the prior
-                focal_ratio, source = viewgraph.focal_ratio_from_model(first), "first mapping (median)"
-            else:
-                source = "COLMAP's prior (first model of 2 images)"
-        except ReconstructionError:
-            focal_ratio, source = None, "COLMAP's prior (no first model)"
-        shutil.rmtree(sfm_dir / "calibration", ignore_errors=True)
+        source = "COLMAP's prior (no first model of >= 3 images)"
+        work = sfm_dir / "calibration"
+        work.mkdir(parents=True, exist_ok=True)
+        copy = work / "database.db"
+        for k in range(2):
+            shutil.copyfile(database, copy)
+            if k == 1:  # the second mapping sees only the pairs the first focal length keeps
+                edges = viewgraph.relative_rotations(verified, focal_ratio=focal_ratio, seed=seed)
+                viewgraph.drop_pairs(copy, viewgraph.rotation_consensus(edges, seed=seed).dropped)
+            ratio = _calibration_focal(copy, image_dir, work / "model", num_images, seed, num_threads,
+                                       mapper)
+            rounds.append(ratio)
+            if ratio is None:
+                break
+            focal_ratio, source = ratio, ("first mapping (median)" if k == 0
+                                          else "second mapping, on the first filter's pairs (median)")
+        shutil.rmtree(work, ignore_errors=True)
     edges = viewgraph.relative_rotations(verified, focal_ratio=focal_ratio, seed=seed)
     cons = viewgraph.rotation_consensus(edges, seed=seed)
     viewgraph.drop_pairs(database, cons.dropped)
     name = verified.names
     info = {"method": "rotations", "threshold_deg": viewgraph.THRESHOLD_DEG,
-            "focal_ratio": focal_ratio, "focal_source": source, "pairs_verified": len(edges),
-            "pairs_kept": len(cons.kept), "pairs_dropped": len(cons.dropped),
+            "focal_ratio": focal_ratio, "focal_source": source, "focal_rounds": rounds,
+            "pairs_verified": len(edges), "pairs_kept": len(cons.kept), "pairs_dropped": len(cons.dropped),
             "dropped": sorted([name[a], name[b]] for a, b in cons.dropped),
             "seconds": time.perf_counter() - t0}
     logger.info("Pair filter (rotation consensus, %.0f deg): kept %d of %d verified pairs%s.",

@@ -44,20 +44,32 @@ THRESHOLD_DEG = 20.0
 #: pairs with fewer verified inliers get no rotation (too few for a stable essential matrix)
 MIN_INLIERS = 15
 #: two-view configurations whose rotation an essential matrix cannot give reliably: a homography
-#: explains the matches (one plane: the decomposition is ambiguous; or no baseline)
+#: explains the matches (one plane, or no baseline); their homography's decomposition gives up
+#: to four candidate rotations instead
 NO_ROTATION = (pycolmap.TwoViewGeometryConfiguration.PLANAR, pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
                pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC)
 
 
 @dataclass
 class Edge:
-    """A verified pair: image ids, inliers, relative rotation ``R`` (cam1 <- cam0) or None."""
+    """A verified pair: image ids, inliers, relative rotation ``R`` (cam1 <- cam0) or None, and
+    for a pair that a homography explains (planar / panoramic) the candidate rotations of its
+    homography's decomposition instead (ambiguous: agreeing with any one of them is agreeing)."""
 
     id0: int
     id1: int
     inliers: int
     R: np.ndarray | None = None
     ransac_inliers: int = 0
+    candidates: list[np.ndarray] = field(default_factory=list)
+
+    def residual(self, R0: np.ndarray, R1: np.ndarray) -> float | None:
+        """Angle (deg) between this pair's rotation and ``R1 R0^T`` (absolute world -> camera
+        rotations); the smallest over the candidates of a planar pair; None if it has neither."""
+        options = [self.R] if self.R is not None else self.candidates
+        if not options:
+            return None
+        return min(_angle(R @ R0 @ R1.T) for R in options)
 
 
 @dataclass
@@ -152,8 +164,7 @@ def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera
         inl = np.asarray(g.inlier_matches)
         edge = Edge(a, b, len(inl))
         edges.append(edge)
-        if len(inl) < MIN_INLIERS or g.config in NO_ROTATION or images[a] not in cameras \
-                or images[b] not in cameras:
+        if len(inl) < MIN_INLIERS or images[a] not in cameras or images[b] not in cameras:
             continue
         ca, cb = cameras[images[a]], cameras[images[b]]
         fa, fb = (None if given or c.has_prior_focal_length or focal_ratio is None
@@ -162,6 +173,9 @@ def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera
         pb = _normalized(cb, keypoints[b][inl[:, 1]], fb)
         scale = (fa or ca.mean_focal_length()) + (fb or cb.mean_focal_length())
         if not (np.isfinite(pa).all() and np.isfinite(pb).all()):
+            continue
+        if g.config in NO_ROTATION:
+            edge.candidates = _homography_rotations(pa, pb, 2 * threshold_px / scale)
             continue
         try:
             E, mask = cv2.findEssentialMat(pa, pb, np.eye(3), cv2.RANSAC, 0.999, 2 * threshold_px / scale)
@@ -173,6 +187,18 @@ def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera
         if n >= MIN_INLIERS:
             edge.R, edge.ransac_inliers = R, int(n)
     return edges
+
+
+def _homography_rotations(pa: np.ndarray, pb: np.ndarray, threshold: float) -> list[np.ndarray]:
+    """Candidate rotations (cam b <- cam a) of the homography of normalised points."""
+    try:
+        H, _ = cv2.findHomography(pa, pb, cv2.RANSAC, threshold)
+        if H is None:
+            return []
+        _, rotations, _, _ = cv2.decomposeHomographyMat(H, np.eye(3))
+    except cv2.error:
+        return []
+    return [np.asarray(R, dtype=np.float64) for R in rotations]
 
 
 def _spanning_forest(nodes: Sequence[int], edges: Sequence[Edge], weights: np.ndarray) -> list[int]:
@@ -222,13 +248,13 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
     """The set of pairs whose rotations agree with one orientation per camera, carrying the most
     inliers (RANSAC over spanning trees, then robust rotation averaging on the consensus).
 
-    Pairs without a rotation (planar, too few inliers) are kept: the filter cannot judge them.
-    Components of the view graph are handled together (a spanning forest); the score only counts
-    pairs inside a component."""
+    Hypotheses are built from the pairs with one rotation; planar pairs (candidate rotations) are
+    judged against the result; pairs with neither (too few inliers) are kept. Components of the
+    view graph are handled together (a spanning forest); the score only counts pairs inside a
+    component."""
     usable = [e for e in edges if e.R is not None]
-    no_rotation = [(e.id0, e.id1) for e in edges if e.R is None]
     if not usable:
-        return Consensus({}, no_rotation, [])
+        return Consensus({}, [(e.id0, e.id1) for e in edges], [])
     nodes = sorted({e.id0 for e in usable} | {e.id1 for e in usable})
     w = np.array([e.inliers for e in usable], dtype=np.float64)
     rng = np.random.default_rng(seed)
@@ -255,11 +281,23 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
                     acc += wk * (e.R.T @ rot[e.id1])
             new[n] = _project_so3(acc) if acc.any() else rot[n]
         rot = new
-    res = _residuals(usable, rot)
-    kept = [(e.id0, e.id1) for e, r in zip(usable, res) if r < threshold_deg] + no_rotation
-    dropped = [(e.id0, e.id1) for e, r in zip(usable, res) if r >= threshold_deg]
-    return Consensus(rot, kept, dropped, {(e.id0, e.id1): float(r) for e, r in zip(usable, res)},
-                     max(1, num_hypotheses))
+    residuals = dict(zip(((e.id0, e.id1) for e in usable), map(float, _residuals(usable, rot))))
+    # planar pairs are judged once the consensus stands, by their best candidate, where both images
+    # are in one component of the rotation graph (else they cannot be judged and are kept)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    index = {n: k for k, n in enumerate(nodes)}
+    _, label = connected_components(coo_matrix(
+        (np.ones(len(usable)), ([index[e.id0] for e in usable], [index[e.id1] for e in usable])),
+        shape=(len(nodes),) * 2), directed=False)
+    for e in edges:
+        if e.R is None and e.id0 in index and e.id1 in index and label[index[e.id0]] == label[index[e.id1]]:
+            r = e.residual(rot[e.id0], rot[e.id1])
+            if r is not None:
+                residuals[(e.id0, e.id1)] = r
+    kept = [(e.id0, e.id1) for e in edges if residuals.get((e.id0, e.id1), 0.0) < threshold_deg]
+    dropped = [(e.id0, e.id1) for e in edges if residuals.get((e.id0, e.id1), 0.0) >= threshold_deg]
+    return Consensus(rot, kept, dropped, residuals, max(1, num_hypotheses))
 
 
 def drop_pairs(database: Path, pairs: Sequence[tuple[int, int]]) -> None:
@@ -284,11 +322,14 @@ def fold_check(rec: pycolmap.Reconstruction, verified: Verified, threshold_deg: 
     total: dict[int, float] = {}
     checked = 0
     for e in edges:
-        if e.R is None or e.id0 not in reg or e.id1 not in reg:
+        if e.id0 not in reg or e.id1 not in reg:
             continue
         R0 = np.asarray(reg[e.id0].cam_from_world().rotation.matrix())
         R1 = np.asarray(reg[e.id1].cam_from_world().rotation.matrix())
-        ok = _angle(e.R @ R0 @ R1.T) < threshold_deg
+        r = e.residual(R0, R1)
+        if r is None:
+            continue
+        ok = r < threshold_deg
         checked += 1
         for i in (e.id0, e.id1):
             total[i] = total.get(i, 0.0) + e.inliers

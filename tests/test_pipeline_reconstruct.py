@@ -214,3 +214,29 @@ def test_reconstruct_with_a_sparse_baseline(photos, tmp_path, name, max_rot):
 
     with h5py.File(s["features"], "r") as fd:  # the detector's keypoints, one set per image
         assert fd[photos["names"][0]]["keypoints"].shape[0] > 100
+
+
+@pytest.fixture(scope="module")
+def symmetric(tmp_path_factory):
+    return synthetic.write_symmetric_object(tmp_path_factory.mktemp("symmetric"), num_views=24)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="issue 15 open: the filter unfolds this scene for seeds 1-2 (and 0 with 2 SIFT "
+                          "threads) but not for seed 0 with one thread or seed 3 (README, SfM 'Where it stops')")
+def test_pair_filter_unfolds_a_symmetric_object(symmetric, tmp_path):
+    """24 views around a building whose front and back porches are copies: without the filter the
+    doppelganger pairs fold the ring (half the cameras 180 deg off), with it every camera is right."""
+    ref = pycolmap.Reconstruction(str(symmetric["reference"]))
+    R = {im.name: np.asarray(im.cam_from_world().rotation.matrix()) for im in ref.images.values()}
+    runs = {pf: Rc.main(symmetric["images"], tmp_path / pf, matcher="sift", reference=symmetric["reference"],
+                        pairs="exhaustive", pair_filter=pf) for pf in ("none", "rotations")}
+    folded, fixed = runs["none"], runs["rotations"]
+    assert folded["camera_errors"]["rotation_error_deg"]["max"] > 90.0  # the fold, without the filter
+    assert fixed["num_reg_images"] >= 20
+    assert fixed["camera_errors"]["rotation_error_deg"]["max"] < 3.0
+    assert not fixed["fold_check"]["suspected"]
+    dropped = fixed["pair_filter"]["dropped"]
+    assert len(dropped) >= 10
+    # every dropped pair is a pair of views at least 90 deg apart (none of the true neighbours)
+    assert all(geo.rotation_angle(R[b] @ R[a].T) > 90.0 for a, b in dropped)

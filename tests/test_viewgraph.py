@@ -49,7 +49,8 @@ def test_consensus_drops_exactly_the_wrong_pairs():
 
 def test_consensus_is_deterministic_and_keeps_pairs_without_rotation():
     _, edges, _ = ring_graph(seed=1)
-    edges.append(vg.Edge(0, 8, 500, None))  # e.g. a planar pair: not judged, kept
+    edges = [e for e in edges if (e.id0, e.id1) != (0, 8)]
+    edges.append(vg.Edge(0, 8, 500, None))  # too few inliers for a rotation: not judged, kept
     a, b = vg.rotation_consensus(edges, seed=3), vg.rotation_consensus(edges, seed=3)
     assert a.kept == b.kept and a.dropped == b.dropped
     assert (0, 8) in a.kept
@@ -62,3 +63,13 @@ def test_a_wrong_pair_with_many_inliers_does_not_win():
     edges.append(vg.Edge(0, 8, 1500, np.eye(3)))  # opposite views "matched" as if seen from one side
     cons = vg.rotation_consensus(edges, seed=0)
     assert cons.dropped == [(0, 8)]
+
+
+def test_planar_pairs_are_judged_by_their_best_candidate():
+    R, edges, _ = ring_graph(seed=4, num_wrong=0)
+    good = vg.Edge(0, 2, 300, None, candidates=[geo.rotation_about_axis([1, 0, 0], 40) @ R[2] @ R[0].T,
+                                                  R[2] @ R[0].T])  # one of its candidates is right
+    wrong = vg.Edge(0, 8, 300, None, candidates=[np.eye(3), geo.rotation_about_axis([0, 0, 1], 30)])
+    edges = [e for e in edges if (e.id0, e.id1) != (0, 2)] + [good, wrong]
+    cons = vg.rotation_consensus(edges, seed=0)
+    assert (0, 2) in cons.kept and cons.dropped == [(0, 8)]
