@@ -222,8 +222,9 @@ def symmetric(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 15 open: the filter unfolds this scene for seeds 1-2 (and 0 with 2 SIFT "
-                          "threads) but not for seed 0 with one thread or seed 3 (README, SfM 'Where it stops')")
+@pytest.mark.xfail(reason="issue 15 open: the filter unfolds this scene for seeds 1-2 (and 0 with "
+                          "OMP_NUM_THREADS=2) but not for seed 0 with 1 thread or seed 3 (README, SfM "
+                          "'Where it stops')")
 def test_pair_filter_unfolds_a_symmetric_object(symmetric, tmp_path):
     """24 views around a building whose front and back porches are copies: without the filter the
     doppelganger pairs fold the ring (half the cameras 180 deg off), with it every camera is right."""
