@@ -63,8 +63,11 @@ def blockwise_dual_softmax_stats(f0: Tensor, f1: Tensor, temperature: float,
     col_max = f0.new_full((b, s), float("-inf"))
     col_arg = f0.new_zeros(b, s, dtype=torch.long)
     for i, j in blocks:
-        sim = masked_similarity(f0[:, i:j], f1, temperature, sub(mask0, i, j), mask1)
-        logp = 2 * sim - lse_row[:, i:j, None] - lse_col[:, None, :]
+        logp = masked_similarity(f0[:, i:j], f1, temperature, sub(mask0, i, j), mask1)
+        if logp.dtype == lse_row.dtype:  # in place, the same operations in the same order: no
+            logp.mul_(2).sub_(lse_row[:, i:j, None]).sub_(lse_col[:, None, :])  # block temporaries
+        else:  # autocast: the out-of-place form promotes to the statistics' dtype
+            logp = 2 * logp - lse_row[:, i:j, None] - lse_col[:, None, :]
         row_max[:, i:j], row_arg[:, i:j] = logp.max(dim=2)
         bmax, barg = logp.max(dim=1)
         better = bmax > col_max
