@@ -576,7 +576,8 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
              "pairs_sha256": hashlib.sha256(pairs_path.read_bytes()).hexdigest(),
              "matcher": label, "matches_fingerprint": fingerprint, "camera_mode": camera_mode,
              "camera_model": camera_model, "camera_params": camera_params, "seed": seed, "max_attempts": max_attempts,
-             "num_threads": num_threads, "mapper": dict(mapper or {}), "pair_filter": pair_filter,
+             "num_threads": num_threads, "mapper": dict(mapper or {}),
+             "pair_filter": pair_filter if pair_filter == "none" else f"{pair_filter}-v{viewgraph.VERSION}",
              "version": sgformer_hloc.__version__}
     summary_path = sfm_dir / "summary.json"
     reused = False

@@ -38,6 +38,8 @@ from . import colmap
 
 logger = logging.getLogger(__name__)
 
+#: bumped when the filter's results change for the same input (part of reconstruct's reuse stamp)
+VERSION = 2
 #: agreement threshold between a pair's rotation and the graph's (deg). The temple's true pairs
 #: agree within 2-17 deg with an estimated focal length, its wrong ones disagree by 45-180 deg.
 THRESHOLD_DEG = 20.0
