@@ -324,13 +324,7 @@ def database_sift(database: Path, image_dir: Path, names: Sequence[str], pairs_p
 def verified_pairs(database: Path) -> list[tuple[int, int, int]]:
     """(id0, id1, inliers) of the verified pairs, most inliers first (ties by ids)."""
     with colmap.open_database(database) as db:
-        pair_ids, geoms = db.read_two_view_geometries()
-    out = []
-    for pid, g in zip(pair_ids, geoms):
-        if g.config in (colmap.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE):
-            continue
-        a, b = pycolmap.pair_id_to_image_pair(pid)
-        out.append((int(a), int(b), len(g.inlier_matches)))
+        out = [(a, b, len(g.inlier_matches)) for a, b, g in colmap.verified_two_view_geometries(db)]
     return sorted(out, key=lambda x: (-x[2], x[0], x[1]))
 
 

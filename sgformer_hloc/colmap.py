@@ -317,6 +317,14 @@ def verify_with_poses(image_ids: dict[str, int], reference: pycolmap.Reconstruct
     return inliers
 
 
+def verified_two_view_geometries(db: pycolmap.Database) -> list[tuple[int, int, pycolmap.TwoViewGeometry]]:
+    """(id0, id1, geometry) of an open database's verified pairs (not UNDEFINED, not DEGENERATE),
+    in the database's order."""
+    pair_ids, geoms = db.read_two_view_geometries()
+    return [(*_pair_id_to_image_ids(pid), g) for pid, g in zip(pair_ids, geoms)
+            if g.config not in (UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE)]
+
+
 def fix_undefined_two_view_geometries(database_path: str | Path) -> int:
     """Rewrite UNDEFINED two-view geometries that hold inliers as CALIBRATED (repairs databases
     written by hloc for pycolmap >= 4.2); returns how many were changed."""
@@ -451,6 +459,6 @@ def write_poses(poses: dict[str, pycolmap.Rigid3d], path: str | Path,
 
 __all__ = ["open_database", "create_empty_db", "create_db_from_model", "import_images",
            "get_image_ids", "import_features", "read_matches", "import_matches", "verify_ransac",
-           "verify_with_poses", "auto_camera_mode", "epipolar_errors", "fix_undefined_two_view_geometries",
+           "verify_with_poses", "auto_camera_mode", "verified_two_view_geometries", "epipolar_errors", "fix_undefined_two_view_geometries",
            "triangulate", "triangulation_from_reference", "query_2d3d", "localize",
            "write_poses", "CALIBRATED"]

@@ -35,6 +35,7 @@ import numpy as np
 import pycolmap
 
 from . import colmap
+from .geometry import rotation_angle as _angle
 
 logger = logging.getLogger(__name__)
 
@@ -62,7 +63,6 @@ class Edge:
     id1: int
     inliers: int
     R: np.ndarray | None = None
-    ransac_inliers: int = 0
     candidates: list[np.ndarray] = field(default_factory=list)
 
     def residual(self, R0: np.ndarray, R1: np.ndarray) -> float | None:
@@ -82,11 +82,6 @@ class Consensus:
     kept: list[tuple[int, int]]
     dropped: list[tuple[int, int]]
     residuals: dict[tuple[int, int], float] = field(default_factory=dict)
-    hypotheses: int = 0
-
-
-def _angle(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
 def _project_so3(M: np.ndarray) -> np.ndarray:
@@ -115,15 +110,7 @@ def read_verified(database: Path) -> Verified:
         all_images = db.read_all_images()
         keypoints = {im.image_id: np.asarray(db.read_keypoints(im.image_id))[:, :2].astype(np.float64)
                      for im in all_images}
-        pair_ids, geoms = db.read_two_view_geometries()
-    out = []
-    for pid, g in zip(pair_ids, geoms):
-        if g.config in (colmap.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE):
-            continue
-        if len(g.inlier_matches) == 0:
-            continue
-        a, b = pycolmap.pair_id_to_image_pair(pid)
-        out.append((int(a), int(b), g))
+        out = [(a, b, g) for a, b, g in colmap.verified_two_view_geometries(db) if len(g.inlier_matches)]
     return Verified(cameras, {im.image_id: im.camera_id for im in all_images},
                     {im.image_id: im.name for im in all_images}, keypoints, out)
 
@@ -187,7 +174,7 @@ def relative_rotations(verified: Verified, cameras: Mapping[int, pycolmap.Camera
             continue
         n, R, _, _ = cv2.recoverPose(E, pa, pb, np.eye(3), mask=mask)
         if n >= MIN_INLIERS:
-            edge.R, edge.ransac_inliers = R, int(n)
+            edge.R = R
     return edges
 
 
@@ -299,7 +286,7 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
                 residuals[(e.id0, e.id1)] = r
     kept = [(e.id0, e.id1) for e in edges if residuals.get((e.id0, e.id1), 0.0) < threshold_deg]
     dropped = [(e.id0, e.id1) for e in edges if residuals.get((e.id0, e.id1), 0.0) >= threshold_deg]
-    return Consensus(rot, kept, dropped, residuals, max(1, num_hypotheses))
+    return Consensus(rot, kept, dropped, residuals)
 
 
 def drop_pairs(database: Path, pairs: Sequence[tuple[int, int]]) -> None:
