@@ -647,8 +647,7 @@ def recover(matches: Path, features: Path | None = None) -> bool:
                 hio.replace_file(tmp, final)
         logger.info("Completed the interrupted commit of %s.", matches)
         marker.unlink()
-        for journal in _journal_files(work):
-            journal.unlink()
+        _remove_journals(work)
         rolled = True
     for tmp in [_tmp_path(matches)] + ([_tmp_path(features)] if features is not None else []):
         if tmp.exists():
@@ -1265,15 +1264,19 @@ def cli(argv: Sequence[str] | None = None) -> tuple[Path, Path]:
     if features is not None and str(features).endswith(".h5"):
         features = Path(features)
 
+    device = args.device
+    if device is None and torch.cuda.is_available():  # this rank's GPU, for the matcher hooks too
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+
     def run() -> tuple[Path, Path]:
         setup = matching_setup(args.matcher, args.conf, args.weights, args.preset,
                                args.match_threshold, rotation_tta=args.rotation_tta,
-                               device=args.device, resize_max=args.resize_max)
+                               device=device, resize_max=args.resize_max)
         out = main(setup.conf, args.pairs, args.images, export_dir=args.export_dir,
                    matches=args.matches, features=features, features_ref=args.features_ref,
                    max_error=args.max_error, cell_size=args.cell_size, max_kps=max_kps,
                    overwrite=args.overwrite, matcher=setup.hook, num_workers=args.num_workers,
-                   device=args.device)
+                   device=device)
         if int(os.environ.get("RANK", "0")) == 0:
             if args.stats is not None and last_stats is not None:
                 s = last_stats
