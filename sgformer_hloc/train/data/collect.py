@@ -12,7 +12,7 @@ Per source file (JPEG / PNG / WebP, folders walked recursively, symlinks followe
 
 1. **Refused**: any path with a component holding a reserved evaluation-set name
    (``RESERVED_NAMES``, case-insensitive substring: hpatches, EVD, WxBS, Strecha,
-   SfM_quality_evaluation, dino, sacre_coeur) or belonging to scikit-image's data folder
+   SfM_quality_evaluation, dino, sacre_coeur, scannet) or belonging to scikit-image's data folder
    (a ``skimage`` / ``scikit-image`` path component) -- these are held out for evaluation.
 2. **Unreadable** files (cv2 cannot decode them) are skipped with one log line.
 3. **Too small**: short side < ``--min-side``.
@@ -83,7 +83,8 @@ from .homography import IMAGE_EXTENSIONS
 logger = logging.getLogger(__name__)
 
 SOURCE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".webp")
-RESERVED_NAMES = ("hpatches", "evd", "wxbs", "strecha", "sfm_quality_evaluation", "dino", "sacre_coeur")
+#: the evaluation-reserved sources (DEVELOPERS.md), refused by name here and by the teacher labelling
+RESERVED_NAMES = ("hpatches", "evd", "wxbs", "strecha", "sfm_quality_evaluation", "dino", "sacre_coeur", "scannet")
 SKIMAGE_NAMES = ("skimage", "scikit-image", "scikit_image")
 ANALYSIS_SIDE = 512
 DEFAULT_THRESHOLDS: dict[str, float] = {

@@ -41,6 +41,7 @@ import torch
 from ... import io as hio
 from ...images import read_image
 from ..supervision import INVALID_COORD as INVALID
+from .collect import reserved_reason
 from .common import PairDataset, read_gray, resize_pad
 from .homography import list_images
 from ...progress import progress
@@ -48,16 +49,15 @@ from ...progress import progress
 logger = logging.getLogger(__name__)
 
 MAX_CORR = 2048  # rows of corr0 / corr1 per sample (a random subset when a pair has more)
-RESERVED = ("hpatches", "evd", "wxbs", "strecha", "sfm_quality_evaluation", "dino", "sacre_coeur", "scannet",
-            "middlebury_temple", "maupertuis", "megadepth_sample")
+#: this project's real pose sets (benchmarks/accuracy.py), refused beside collect's RESERVED_NAMES
+EVALUATION_SETS = ("middlebury_temple", "maupertuis", "megadepth_sample")
 LABEL_FORMAT = 1
 
 
 def _check_not_reserved(folder: Path) -> None:
-    parts = [p.lower() for p in folder.resolve().parts]
-    hit = next((r for r in RESERVED if any(r in p for p in parts)), None)
-    if hit:
-        raise ValueError(f"{folder}: '{hit}' is reserved for evaluation; it is never used for training")
+    reason = reserved_reason(folder.resolve(), exclude=EVALUATION_SETS)
+    if reason:
+        raise ValueError(f"{folder}: {reason}: reserved for evaluation, never used for training")
 
 
 def _pair_id(path0: Path, path1: Path) -> str:
