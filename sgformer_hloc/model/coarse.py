@@ -13,9 +13,11 @@ NEG_INF = -1e9  # LoFTR's fill value for masked scores (a true -inf would give N
 
 
 def similarity(f0: Tensor, f1: Tensor, temperature: float) -> Tensor:
-    """S = <f0 / sqrt(d), f1 / sqrt(d)> / temperature, (B, L, S) from (B, L, d) and (B, S, d)."""
-    d = f0.shape[-1]
-    return torch.einsum("bld,bsd->bls", f0 / d**0.5, f1 / d**0.5) / temperature
+    """S = <f0, f1> / (d * temperature), (B, L, S) from (B, L, d) and (B, S, d).
+
+    One scale on the (B, L, d) side and one batched matmul: no (L, S)-sized scaling pass.
+    """
+    return torch.bmm(f0 * (1.0 / (f0.shape[-1] * temperature)), f1.transpose(1, 2))
 
 
 def masked_similarity(f0: Tensor, f1: Tensor, temperature: float, mask0: Tensor | None,
@@ -39,43 +41,95 @@ def _row_blocks(length: int, block: int):
     return [(i, min(i + block, length)) for i in range(0, length, block)]
 
 
+# Column sums of a block go through one shift per block (its largest row maximum M) instead of
+# one per column, so that the exponentials of the row log-sum-exp serve both. Exact unless a
+# column's best score lies far below M (its terms would underflow): such columns, e.g. padded
+# ones, take a per-column log-sum-exp instead. 60 keeps every term above 1e-26 of its column's sum.
+_SHARED_SHIFT_MARGIN = 60.0
+
+
+def _column_logsumexp(sim_t: Tensor, e: Tensor, row_lse_max: Tensor) -> Tensor:
+    """log sum_i exp(S_ij) for a transposed block ``sim_t`` (S, n) of one image pair, given
+    e = exp(S - rowmax) (S, n) and the row maxima (n,)."""
+    shift = row_lse_max.max()
+    weights = (row_lse_max - shift).exp()  # exp(rowmax_i - M) <= 1
+    lse = torch.mv(e, weights).log_() + shift
+    far = sim_t.amax(dim=1) < shift - _SHARED_SHIFT_MARGIN
+    if far.any():
+        lse[far] = sim_t[far].logsumexp(dim=1)
+    return lse
+
+
 @torch.no_grad()
 def blockwise_dual_softmax_stats(f0: Tensor, f1: Tensor, temperature: float,
                                  mask0: Tensor | None = None, mask1: Tensor | None = None,
-                                 block: int = 1024) -> dict[str, Tensor]:
-    """Row/column maxima and argmaxima of the dual-softmax matrix, computed in row blocks.
+                                 block: int = 1024, threshold: float | None = None
+                                 ) -> dict[str, Tensor]:
+    """Row/column maxima and argmaxima of the dual-softmax matrix, computed in blocks.
 
-    log P_ij = 2 S_ij - lse_row_i - lse_col_j, so two passes over row blocks suffice: the first
-    accumulates both log-sum-exps, the second the maxima. Returns row_max, row_arg (B, L) and
-    col_max, col_arg (B, S).
+    log P_ij = 2 S_ij - lse_row_i - lse_col_j. One pass over blocks of rows (each block held
+    transposed, (S, rows), so that every reduction runs along contiguous memory) gives both
+    log-sum-exps and, as lse_row is complete for the rows of a block, the column maxima and
+    argmaxima. Row maxima need the complete lse_col: with ``threshold`` they are computed only
+    for the rows a mutual match above it can use (the argmax rows of the columns whose maximum
+    exceeds it), otherwise for all rows in a second pass. Returns row_max, row_arg (B, L) and
+    col_max, col_arg (B, S); with ``threshold``, rows left out hold row_max 0, row_arg 0.
     """
     b, length, _ = f0.shape
     s = f1.shape[1]
-    blocks = _row_blocks(length, block)
-    sub = lambda m, i, j: None if m is None else m[:, i:j]  # noqa: E731
-    lse_row = f0.new_empty(b, length)
-    lse_col = f0.new_full((b, s), float("-inf"))
-    for i, j in blocks:
-        sim = masked_similarity(f0[:, i:j], f1, temperature, sub(mask0, i, j), mask1)
-        lse_row[:, i:j] = sim.logsumexp(dim=2)
-        lse_col = torch.logaddexp(lse_col, sim.logsumexp(dim=1))
-    row_max, row_arg = f0.new_empty(b, length), f0.new_empty(b, length, dtype=torch.long)
-    col_max = f0.new_full((b, s), float("-inf"))
+    f0s = f0 * (1.0 / (f0.shape[-1] * temperature))  # the scale of :func:`similarity`
+    fill = NEG_INF  # on float32 blocks: statistics stay float32 under autocast too
+    lse_row = f0.new_empty(b, length, dtype=torch.float32)
+    lse_col = lse_row.new_full((b, s), float("-inf"))
+    col_best = lse_col.clone()  # max_i 2 S_ij - lse_row_i
     col_arg = f0.new_zeros(b, s, dtype=torch.long)
-    for i, j in blocks:
-        logp = masked_similarity(f0[:, i:j], f1, temperature, sub(mask0, i, j), mask1)
-        if logp.dtype == lse_row.dtype:  # in place, the same operations in the same order: no
-            logp.mul_(2).sub_(lse_row[:, i:j, None]).sub_(lse_col[:, None, :])  # block temporaries
-        else:  # autocast: the out-of-place form promotes to the statistics' dtype
-            logp = 2 * logp - lse_row[:, i:j, None] - lse_col[:, None, :]
-        row_max[:, i:j], row_arg[:, i:j] = logp.max(dim=2)
-        bmax, barg = logp.max(dim=1)
-        better = bmax > col_max
-        col_max = torch.where(better, bmax, col_max)
-        col_arg = torch.where(better, barg + i, col_arg)
-    row_max, col_max = row_max.exp(), col_max.exp()
-    if mask0 is not None:  # padded cells carry no confidence
-        row_max, col_max = row_max * mask0, col_max * mask1
+    n_max = min(block, length)
+    sim_buf = lse_row.new_empty(s * n_max)  # reused blocks: no page faults of fresh allocations
+    e_buf = lse_row.new_empty(s * n_max)
+    for bi in range(b):
+        for i, j in _row_blocks(length, block):
+            sim_t = sim_buf[:s * (j - i)].view(s, j - i)
+            if f0s.dtype == torch.float32:
+                torch.mm(f1[bi], f0s[bi, i:j].t(), out=sim_t)  # (S, n): S_ij transposed
+            else:  # autocast
+                sim_t.copy_(torch.mm(f1[bi], f0s[bi, i:j].t()))
+            if mask0 is not None:
+                sim_t.masked_fill_(~(mask1[bi, :, None] & mask0[bi, None, i:j]), fill)
+            row_m = sim_t.amax(dim=0)  # (n,)
+            e = torch.sub(sim_t, row_m, out=e_buf[:s * (j - i)].view(s, j - i)).exp_()
+            lse_row[bi, i:j] = e.sum(dim=0).log_().add_(row_m)
+            lse_col[bi] = torch.logaddexp(lse_col[bi], _column_logsumexp(sim_t, e, row_m))
+            t = sim_t.mul_(2).sub_(lse_row[bi, i:j])  # in place: 2 S - lse_row
+            bmax, barg = t.max(dim=1)
+            better = bmax > col_best[bi]
+            col_best[bi] = torch.where(better, bmax, col_best[bi])
+            col_arg[bi] = torch.where(better, barg + i, col_arg[bi])
+    del e_buf
+    col_max = (col_best - lse_col).exp()
+    if mask1 is not None:  # padded cells carry no confidence
+        col_max = col_max * mask1
+    row_max = torch.full_like(lse_row, float("-inf"))
+    row_arg = f0.new_zeros(b, length, dtype=torch.long)
+    for bi in range(b):
+        if threshold is None:
+            rows = torch.arange(length, device=f0.device)
+        else:
+            keep = col_max[bi] > threshold
+            rows = torch.unique(col_arg[bi][keep])
+        for i, j in _row_blocks(len(rows), block):
+            r = rows[i:j]
+            logp = sim_buf[:s * (j - i)].view(j - i, s)
+            if f0s.dtype == torch.float32:
+                torch.mm(f0s[bi, r], f1[bi].t(), out=logp)  # (n, S)
+            else:
+                logp.copy_(torch.mm(f0s[bi, r], f1[bi].t()))
+            if mask0 is not None:
+                logp.masked_fill_(~(mask0[bi, r, None] & mask1[bi, None, :]), fill)
+            logp.mul_(2).sub_(lse_row[bi, r, None]).sub_(lse_col[bi])
+            row_max[bi, r], row_arg[bi, r] = logp.max(dim=1)
+    row_max = row_max.exp()
+    if mask0 is not None:
+        row_max = row_max * mask0
     return {"row_max": row_max, "row_arg": row_arg, "col_max": col_max, "col_arg": col_arg}
 
 
@@ -126,8 +180,10 @@ class CoarseMatching(nn.Module):
         self.conf = conf
 
     def forward(self, f0: Tensor, f1: Tensor, data: dict, mask0: Tensor | None = None,
-                mask1: Tensor | None = None) -> None:
-        """f0 (B, L, d), f1 (B, S, d), coarse masks (B, L)/(B, S). Writes match fields into ``data``."""
+                mask1: Tensor | None = None, all_rows: bool = False) -> None:
+        """f0 (B, L, d), f1 (B, S, d), coarse masks (B, L)/(B, S). Writes match fields into ``data``;
+        ``all_rows``: the inference statistics ``data["coarse_stats"]`` hold the row maxima of
+        every row (heatmaps), not only of the rows that can match."""
         c = self.conf
         hw0, hw1 = data["hw0_c"], data["hw1_c"]
         b = f0.shape[0]
@@ -145,7 +201,8 @@ class CoarseMatching(nn.Module):
                     data, b_ids, i_ids, j_ids, mconf, mask0, mask1, f0.shape[1], f1.shape[1])
         else:
             stats = blockwise_dual_softmax_stats(f0, f1, c["temperature"], mask0, mask1,
-                                                 c["coarse_block_rows"])
+                                                 c["coarse_block_rows"],
+                                                 None if all_rows else c["match_threshold"])
             data["coarse_stats"] = stats
             b_ids, i_ids, j_ids, mconf = mutual_matches(stats["row_max"], stats["row_arg"],
                                                         stats["col_arg"], c["match_threshold"],

@@ -46,7 +46,7 @@ default_conf: dict = {
     "train_coarse_percent": 0.3,
     "train_pad_num_gt_min": 200,
     # memory
-    "coarse_block_rows": 1024,  # rows of the score matrix per dual-softmax block
+    "coarse_block_rows": 256,  # rows of the score matrix per dual-softmax block (cache-sized)
     "max_coarse_tokens": 16384,  # per image: 1024 x 1024 px; beyond: error or downscale
     "oversize": "error",  # "error" | "downscale"
 }
@@ -153,7 +153,7 @@ class SGFormer(nn.Module):
         if mask is not None:
             mc0, mc1 = downsample_mask(mask, 8).flatten(1).chunk(2)
         data.update(mask_c0=mc0, mask_c1=mc1)
-        self.coarse_matching(c0, c1, data, mc0, mc1)
+        self.coarse_matching(c0, c1, data, mc0, mc1, all_rows=return_heatmaps)
         f0, f1 = fine.chunk(2)
         win0, win1 = self.fine_preprocess(f0, f1, c0, c1, data)
         self.fine_matching(win0, win1, data)
