@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from ..images import image_to_tensor, resize_to, resized_size, to_gray
-from .sgformer import ARCH_KEYS, PRESETS, SGFormer, default_conf, make_conf
+from .sgformer import ARCH_KEYS, PRESETS, RUNTIME_KEYS, SGFormer, default_conf, make_conf
 
 logger = logging.getLogger(__name__)
 
@@ -86,7 +86,8 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
         raise CheckpointError(f"{path}: architecture keys differ from the checkpoint: {clash}")
     try:
         model = SGFormer(make_conf(conf.get("preset", "outdoor"),
-                                   **{**{k: v for k, v in conf.items() if k in default_conf and k != "preset"},
+                                   **{**{k: v for k, v in conf.items()
+                                         if k in default_conf and k != "preset" and k not in RUNTIME_KEYS},
                                       **overrides}))
         model.load_state_dict(state, strict=True)
     except (RuntimeError, ValueError, KeyError) as err:

@@ -15,7 +15,7 @@ def elu_feature_map(x: Tensor) -> Tensor:
 
 
 def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = None,
-                     kv_mask: Tensor | None = None, eps: float = 1e-6) -> Tensor:
+                     kv_mask: Tensor | None = None, eps: float = 1e-6, inplace: bool = False) -> Tensor:
     """Multi-head linear attention, Eq. (4): out_l = sum_s phi(q_l).phi(k_s) v_s / sum_s phi(q_l).phi(k_s).
 
     Args:
@@ -28,12 +28,17 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = No
     All heads go through single batched matmuls on the flat (B, N, H*D) layout, with the per-head
     sums as block-diagonal matrices: H times the FLOPs of the per-head products, which are tiny,
     but no head permutes, which dominate on CPU at 1/2 resolution.
+
+    ``inplace`` (inference): the feature map overwrites q and k, and the normalisation the
+    product: the same values without two (L, H*D)-sized temporaries.
     """
     b, length, h, d = q.shape
     dv = v.shape[-1]
-    same = q is k  # TSA's Q = K = T_s: map once
-    qf = elu_feature_map(q.reshape(b, length, h * d))
-    kf = qf if same else elu_feature_map(k.reshape(b, -1, h * d))
+    # TSA's Q = K = T_s (two views of one tensor): map once
+    same = q is k or (q.data_ptr() == k.data_ptr() and q.shape == k.shape and q.stride() == k.stride())
+    phi = (lambda x: F.elu_(x).add_(1.0)) if inplace else elu_feature_map
+    qf = phi(q.reshape(b, length, h * d))
+    kf = qf if same else phi(k.reshape(b, -1, h * d))
     vf = v.reshape(b, -1, h * dv)
     if q_mask is not None:
         qf = qf * q_mask[:, :, None]
@@ -47,13 +52,19 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = No
     blocks = (head_k[:, None] == head_v[None]).to(qf.dtype)  # (HD, HDv) block-diagonal ones
     kv = torch.bmm(kf.transpose(1, 2), vf / s if s > 1 else vf) * blocks  # (B, HD, HDv)
     k_sum = kf.sum(dim=1)[:, :, None] * (head_k[:, None] == torch.arange(h, device=q.device)).to(qf.dtype)
-    z = torch.bmm(qf, k_sum) + eps  # (B, L, H): phi(q_l) . sum_s phi(k_s), per head
-    out = torch.bmm(qf, kv).view(b, length, h, dv) / z[..., None]
+    z = torch.bmm(qf, k_sum).add_(eps)  # (B, L, H): phi(q_l) . sum_s phi(k_s), per head
+    out = torch.bmm(qf, kv).view(b, length, h, dv)
+    out = out.div_(z[..., None]) if inplace else out / z[..., None]
     return out * s if s > 1 else out
 
 
 def softmax_attention(q: Tensor, k: Tensor, v: Tensor, kv_mask: Tensor | None = None) -> Tensor:
-    """Scaled dot-product softmax attention on (B, L, H, D) tensors, invalid keys masked out."""
+    """Scaled dot-product softmax attention on (B, L, H, D) tensors, invalid keys masked out.
+
+    Returns a (B, L, H, D) view of the (B, H, L, D) result. On CPU, SDPA's fused flash kernel
+    (online softmax over key blocks, nothing L x S-sized) is the cheapest exact path: at
+    4800 tokens and head width 32 it runs at ~110 GFLOP/s on 2 threads, the math path at ~25.
+    """
     mask = None
     if kv_mask is not None:
         mask = kv_mask[:, None, None, :]  # (B, 1, 1, S), True = attend
@@ -90,8 +101,17 @@ def rope_tables(height: int, width: int, dim: int, theta: float = 10000.0,
         return angles.cos(), angles.sin()
 
 
-def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+def apply_rope(x: Tensor, cos: Tensor, sin: Tensor, out: Tensor | None = None) -> Tensor:
     """Rotate channel pairs (m, m + dim/2) of x (..., N, dim) by the angles whose (N, dim/2) cos
-    and sin are given (the "rotate half" layout: one concat, no interleaving copies)."""
+    and sin are given (the "rotate half" layout: one concat, no interleaving copies).
+
+    ``out`` (inference): write the rotation into this (..., N, dim) view, e.g. the first
+    channels of a wider buffer, in four passes over half-width data and no temporaries.
+    """
     x1, x2 = x.chunk(2, dim=-1)
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+    if out is None:
+        return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1)
+    o1, o2 = out.chunk(2, dim=-1)
+    torch.mul(x1, cos, out=o1).addcmul_(x2, sin, value=-1.0)
+    torch.mul(x1, sin, out=o2).addcmul_(x2, cos)
+    return out

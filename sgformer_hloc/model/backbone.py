@@ -14,6 +14,27 @@ from torch import Tensor, nn
 from .attention import apply_rope, linear_attention, rope_tables, softmax_attention
 
 
+class FastInference:
+    """Mixin: ``fast`` (default on; the conf's ``fast_inference``) lets a module take its
+    inference path, in-place element-wise steps and fewer temporaries, whenever autograd is off.
+    The same operations as the plain path in the same order: its outputs agree to float
+    rounding (tests/test_model.py compares both)."""
+
+    fast: bool = True
+
+    def inplace(self) -> bool:
+        return self.fast and not torch.is_grad_enabled()
+
+
+def act_(act: nn.Module, x: Tensor) -> Tensor:
+    """The activation module ``act`` applied in place to x."""
+    if isinstance(act, nn.LeakyReLU):
+        return F.leaky_relu_(x, act.negative_slope)
+    if isinstance(act, nn.GELU):
+        return torch.ops.aten.gelu_(x, approximate=act.approximate)
+    return act(x)
+
+
 def downsample_mask(mask: Tensor | None, stride: int) -> Tensor | None:
     """(B, H, W) bool pixel mask -> (B, H/s, W/s): a cell is valid if its top-left pixel is (LoFTR)."""
     return None if mask is None else mask[:, ::stride, ::stride]
@@ -29,7 +50,7 @@ def nhwc(x: Tensor) -> Tensor:
     return x.permute(0, 2, 3, 1)
 
 
-class PosPE(nn.Module):
+class PosPE(FastInference, nn.Module):
     """Positional Patch Embedding (MatchFormer's PatchEmbed + Positional).
 
     conv(k, stride 2) -> x * sigmoid(DWConv3x3(x)) -> LayerNorm. The paper describes a depth-wise
@@ -46,10 +67,12 @@ class PosPE(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """x (B, C_in, H, W) -> (B, H/2, W/2, C)."""
         x = self.proj(x.contiguous(memory_format=torch.channels_last))
+        if self.inplace():
+            return self.norm(nhwc(self.gate(x).sigmoid_().mul_(x)))
         return self.norm(nhwc(x * torch.sigmoid(self.gate(x))))
 
 
-class DWMlp(nn.Module):
+class DWMlp(FastInference, nn.Module):
     """fc -> DWConv3x3 -> activation -> fc on (B, H, W, C) tokens (Eq. 6's MLP_dwconv,
     MatchFormer's MixFFN)."""
 
@@ -61,10 +84,11 @@ class DWMlp(nn.Module):
         self.fc2 = nn.Linear(hidden, out_dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.act(nhwc(self.dwconv(nchw(self.fc1(x))))))
+        hidden = nhwc(self.dwconv(nchw(self.fc1(x))))
+        return self.fc2(act_(self.act, hidden) if self.inplace() else self.act(hidden))
 
 
-class StructureExtractor(nn.Module):
+class StructureExtractor(FastInference, nn.Module):
     """Eq. (1)-(2): f_struct = sigmoid(Conv3x3(LeakyReLU(BN(DSConv(f))))), DSConv = 1x1(DW3x3)."""
 
     def __init__(self, dim: int, struct_dim: int):
@@ -77,10 +101,13 @@ class StructureExtractor(nn.Module):
 
     def forward(self, f: Tensor) -> Tensor:
         """(B, H, W, C) -> (B, H, W, struct_dim)."""
-        return nhwc(torch.sigmoid(self.out(self.act(self.bn(self.pw(self.dw(nchw(f))))))))
+        x = self.bn(self.pw(self.dw(nchw(f))))
+        if self.inplace():
+            return nhwc(self.out(act_(self.act, x)).sigmoid_())
+        return nhwc(torch.sigmoid(self.out(self.act(x))))
 
 
-class TSABlock(nn.Module):
+class TSABlock(FastInference, nn.Module):
     """Triple-Structure-Attention block, Eq. (1)-(6), one multi-head linear self-attention.
 
     ``attention="structure"`` (the paper): Q = K = T_s = 1x1conv(concat(f_struct, RoPE(f))) and
@@ -114,6 +141,17 @@ class TSABlock(nn.Module):
     def query_key(self, f: Tensor) -> tuple[Tensor, Tensor]:
         """Q and K tokens (B, H, W, C) of the feature map f (B, H, W, C)."""
         b, h, w, c = f.shape
+        if self.attention == "structure" and self.inplace():
+            # RoPE(f) and f_struct written side by side into one buffer: no concat copy
+            both = f.new_empty(b, h * w, self.struct_token.in_features)
+            src = f.reshape(b, h * w, c)
+            if self.rope:
+                apply_rope(src, *rope_tables(h, w, c, self.rope_theta, f.device), out=both[..., :c])
+            else:
+                both[..., :c] = src
+            both[..., c:] = self.extractor(f).reshape(b, h * w, -1)
+            t_s = self.struct_token(both).view(b, h, w, c)
+            return t_s, t_s
         g = f
         if self.rope:
             g = apply_rope(f.reshape(b, h * w, c), *rope_tables(h, w, c, self.rope_theta, f.device))
@@ -129,11 +167,14 @@ class TSABlock(nn.Module):
         t_v = self.v_proj(f)
         m = None if mask is None else mask.flatten(1)
         split = lambda t: t.reshape(b, h * w, self.heads, c // self.heads)  # noqa: E731
-        t_vw = linear_attention(split(q), split(k), split(t_v), m, m).reshape(b, h, w, c)
+        fast = self.inplace()
+        t_vw = linear_attention(split(q), split(k), split(t_v), m, m, inplace=fast).reshape(b, h, w, c)
+        if fast:
+            return self.mlp(self.norm(torch.cat([t_v, t_vw], dim=-1))).add_(t_v)
         return t_v + self.mlp(self.norm(torch.cat([t_v, t_vw], dim=-1)))
 
 
-class AttentionBlock(nn.Module):
+class AttentionBlock(FastInference, nn.Module):
     """Pre-norm softmax self- or cross-attention block with a MixFFN (MatchFormer's layout)."""
 
     def __init__(self, dim: int, heads: int, mlp_ratio: float, cross: bool):
@@ -147,6 +188,8 @@ class AttentionBlock(nn.Module):
         self.mlp = DWMlp(dim, int(mlp_ratio * dim), dim, nn.GELU)
 
     def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        if self.inplace():
+            return self._forward_inference(x, mask)
         b, h, w, c = x.shape
         y = self.norm1(x).reshape(b, h * w, c)
         src, m = y, None if mask is None else mask.flatten(1)
@@ -157,6 +200,31 @@ class AttentionBlock(nn.Module):
         k, v = self.kv(src).reshape(b, -1, 2, self.heads, c // self.heads).unbind(2)
         x = x + self.proj(softmax_attention(q, k, v, m).reshape(b, h, w, c))
         return x + self.mlp(self.norm2(x))
+
+    def _forward_inference(self, x: Tensor, mask: Tensor | None) -> Tensor:
+        """Residual sums in place; cross-attention as one SDPA call per direction on the halves
+        of Q and KV (no swapped copy of the tokens); with padding, each image attends to its
+        valid keys only (the masked ones weigh exactly 0), one call per image."""
+        b, h, w, c = x.shape
+        y = self.norm1(x).reshape(b, h * w, c)
+        q = self.q(y).view(b, -1, self.heads, c // self.heads)
+        k, v = self.kv(y).view(b, -1, 2, self.heads, c // self.heads).unbind(2)
+        m = None if mask is None else mask.flatten(1)
+        if m is None and not self.cross:
+            msg = softmax_attention(q, k, v).contiguous()
+        else:
+            other = [(i + b // 2) % b if self.cross else i for i in range(b)]
+            msg = torch.cat([softmax_attention(q[i:i + 1], *self._valid_keys(k, v, m, j))
+                             for i, j in enumerate(other)])
+        x = self.proj(msg.view(b, h, w, c)).add_(x)
+        return self.mlp(self.norm2(x)).add_(x)
+
+    @staticmethod
+    def _valid_keys(k: Tensor, v: Tensor, m: Tensor | None, j: int) -> tuple[Tensor, Tensor]:
+        if m is None:
+            return k[j:j + 1], v[j:j + 1]
+        keep = m[j].nonzero()[:, 0]
+        return k[j:j + 1, keep], v[j:j + 1, keep]
 
 
 class Stage(nn.Module):
@@ -178,13 +246,51 @@ class Stage(nn.Module):
         return x if mask is None else x * mask[..., None]
 
 
-def refine(in_dim: int, out_dim: int) -> nn.Sequential:
-    """FPN output head: conv3x3 -> BN -> LeakyReLU -> conv3x3 (MatchFormer / LoFTR)."""
-    return nn.Sequential(nn.Conv2d(in_dim, in_dim, 3, padding=1, bias=False), nn.BatchNorm2d(in_dim),
+class Refine(FastInference, nn.Sequential):
+    """FPN output head: conv3x3 -> BN -> LeakyReLU -> conv3x3 (MatchFormer / LoFTR); the
+    activation in place at inference."""
+
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__(nn.Conv2d(in_dim, in_dim, 3, padding=1, bias=False), nn.BatchNorm2d(in_dim),
                          nn.LeakyReLU(), nn.Conv2d(in_dim, out_dim, 3, padding=1, bias=False))
 
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.inplace():
+            return super().forward(x)
+        conv, bn, act, out = self
+        return out(act_(act, bn(conv(x))))
 
-class FPN(nn.Module):
+    def windows(self, x: Tensor, b_ids: Tensor, cells: Tensor, width: int, window: int,
+                stride: int) -> Tensor:
+        """The windows (M, window^2, C_out) that :func:`fine.gather_windows` would cut from
+        ``self(x)``, computed on those pixels only: the two 3x3 convolutions run on
+        (window + 4)^2 patches of x, with the zeros of their padding (the head's output and its
+        hidden map are zero outside the map) restored by masks. Same weights, same sums: the
+        dense map equals it to float rounding, and only its windows are ever read."""
+        from .fine import gather_windows
+
+        conv, bn, act, out = self
+        size = window + 4
+        m, c, (h, w) = len(b_ids), x.shape[1], x.shape[-2:]
+        patches = gather_windows(x, b_ids, cells, width, size, stride)  # zeros outside x
+        patches = nchw(patches.view(m, size, size, c))
+        hidden = act_(act, bn(F.conv2d(patches, conv.weight, conv.bias)))  # (M, C, window + 2, ..)
+        hidden = hidden.mul_(self._inside(cells, width, stride, window + 2, h, w))
+        y = F.conv2d(hidden, out.weight, out.bias).mul_(self._inside(cells, width, stride, window, h, w))
+        return nhwc(y).reshape(m, window * window, -1)
+
+    @staticmethod
+    def _inside(cells: Tensor, width: int, stride: int, size: int, h: int, w: int) -> Tensor:
+        """(M, 1, size, size) float: 1 where the size x size patch centred on each cell's fine
+        pixel lies inside the (h, w) map."""
+        offs = torch.arange(size, device=cells.device) - size // 2
+        ys = (cells // width * stride)[:, None] + offs
+        xs = (cells % width * stride)[:, None] + offs
+        inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+        return inside[:, None].float()
+
+
+class FPN(FastInference, nn.Module):
     """Top-down decoder from the 4 stages to coarse (1/8, d_coarse) and fine (1/2, d_fine)."""
 
     def __init__(self, dims: list[int], d_coarse: int, d_fine: int):
@@ -192,18 +298,26 @@ class FPN(nn.Module):
         d1, d2, d3, d4 = dims
         self.lat4 = nn.Conv2d(d4, d4, 1, bias=False)
         self.lat3 = nn.Conv2d(d3, d4, 1, bias=False)
-        self.out3 = refine(d4, d_coarse)
+        self.out3 = Refine(d4, d_coarse)
         self.lat2 = nn.Conv2d(d2, d_coarse, 1, bias=False)
-        self.out2 = refine(d_coarse, d2)
+        self.out2 = Refine(d_coarse, d2)
         self.lat1 = nn.Conv2d(d1, d2, 1, bias=False)
-        self.out1 = refine(d2, d_fine)
+        self.out1 = Refine(d2, d_fine)
 
     @staticmethod
     def up(x: Tensor, like: Tensor) -> Tensor:
         return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=True)
 
-    def forward(self, x1: Tensor, x2: Tensor, x3: Tensor, x4: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, x1: Tensor, x2: Tensor, x3: Tensor, x4: Tensor,
+                fine_input: bool = False) -> tuple[Tensor, Tensor]:
+        """-> (coarse, fine) maps; ``fine_input``: instead of the fine map, the input of its head
+        ``out1``, for :meth:`Refine.windows` to compute the fine windows alone."""
         l4 = self.lat4(x4)
+        if self.inplace():
+            c3 = self.out3(self.lat3(x3).add_(self.up(l4, x3)))
+            c2 = self.out2(self.lat2(x2).add_(self.up(c3, x2)))
+            z = self.lat1(x1).add_(self.up(c2, x1))
+            return c3, z if fine_input else self.out1(z)
         c3 = self.out3(self.lat3(x3) + self.up(l4, x3))
         c2 = self.out2(self.lat2(x2) + self.up(c3, x2))
         c1 = self.out1(self.lat1(x1) + self.up(c2, x1))
@@ -230,10 +344,12 @@ class Backbone(nn.Module):
         self.stages = nn.ModuleList(stages)
         self.fpn = FPN(dims, conf["d_coarse"], conf["d_fine"])
 
-    def forward(self, images: Tensor, mask: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """images (2B, 1, H, W), H and W multiples of 16; mask (2B, H, W) -> (coarse, fine) maps."""
+    def forward(self, images: Tensor, mask: Tensor | None = None,
+                fine_input: bool = False) -> tuple[Tensor, Tensor]:
+        """images (2B, 1, H, W), H and W multiples of 16; mask (2B, H, W) -> (coarse, fine) maps
+        (``fine_input``: see :meth:`FPN.forward`)."""
         feats, x = [], images
         for i, stage in enumerate(self.stages):
             feats.append(stage(x, downsample_mask(mask, 2 ** (i + 1))))
             x = nchw(feats[-1])
-        return self.fpn(*map(nchw, feats))
+        return self.fpn(*map(nchw, feats), fine_input=fine_input)

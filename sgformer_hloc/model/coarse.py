@@ -63,74 +63,89 @@ def _column_logsumexp(sim_t: Tensor, e: Tensor, row_lse_max: Tensor) -> Tensor:
 @torch.no_grad()
 def blockwise_dual_softmax_stats(f0: Tensor, f1: Tensor, temperature: float,
                                  mask0: Tensor | None = None, mask1: Tensor | None = None,
-                                 block: int = 1024, threshold: float | None = None
+                                 block: int = 256, threshold: float | None = None
                                  ) -> dict[str, Tensor]:
     """Row/column maxima and argmaxima of the dual-softmax matrix, computed in blocks.
 
-    log P_ij = 2 S_ij - lse_row_i - lse_col_j. One pass over blocks of rows (each block held
-    transposed, (S, rows), so that every reduction runs along contiguous memory) gives both
-    log-sum-exps and, as lse_row is complete for the rows of a block, the column maxima and
-    argmaxima. Row maxima need the complete lse_col: with ``threshold`` they are computed only
-    for the rows a mutual match above it can use (the argmax rows of the columns whose maximum
-    exceeds it), otherwise for all rows in a second pass. Returns row_max, row_arg (B, L) and
-    col_max, col_arg (B, S); with ``threshold``, rows left out hold row_max 0, row_arg 0.
+    Padded cells are left out (their scores, -1e9 in :func:`masked_similarity`, add exactly
+    nothing to the sums of valid cells); each pair's valid cells go to :func:`_pair_stats`.
+    Returns row_max, row_arg (B, L) and col_max, col_arg (B, S); padded cells hold 0, and with
+    ``threshold`` so do the rows that cannot hold a match above it.
     """
     b, length, _ = f0.shape
     s = f1.shape[1]
-    f0s = f0 * (1.0 / (f0.shape[-1] * temperature))  # the scale of :func:`similarity`
-    fill = NEG_INF  # on float32 blocks: statistics stay float32 under autocast too
-    lse_row = f0.new_empty(b, length, dtype=torch.float32)
-    lse_col = lse_row.new_full((b, s), float("-inf"))
-    col_best = lse_col.clone()  # max_i 2 S_ij - lse_row_i
+    row_max, col_max = f0.new_zeros(b, length, dtype=torch.float32), f0.new_zeros(b, s, dtype=torch.float32)
+    row_arg = f0.new_zeros(b, length, dtype=torch.long)
     col_arg = f0.new_zeros(b, s, dtype=torch.long)
+    for bi in range(b):
+        i0 = None if mask0 is None else mask0[bi].nonzero()[:, 0]
+        i1 = None if mask1 is None else mask1[bi].nonzero()[:, 0]
+        a = f0[bi] if i0 is None else f0[bi, i0]
+        c = f1[bi] if i1 is None else f1[bi, i1]
+        if len(a) == 0 or len(c) == 0:
+            continue
+        rmax, rarg, cmax, carg = _pair_stats(a, c, temperature, block, threshold)
+        if i0 is None and i1 is None:
+            row_max[bi], row_arg[bi], col_max[bi], col_arg[bi] = rmax, rarg, cmax, carg
+            continue
+        rows = slice(None) if i0 is None else i0
+        cols = slice(None) if i1 is None else i1
+        row_max[bi, rows] = rmax
+        row_arg[bi, rows] = rarg if i1 is None else i1[rarg]
+        col_max[bi, cols] = cmax
+        col_arg[bi, cols] = carg if i0 is None else i0[carg]
+    return {"row_max": row_max, "row_arg": row_arg, "col_max": col_max, "col_arg": col_arg}
+
+
+def _pair_stats(f0: Tensor, f1: Tensor, temperature: float, block: int,
+                threshold: float | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """row_max, row_arg (L,), col_max, col_arg (S,) of the dual softmax of one pair (L, d), (S, d).
+
+    log P_ij = 2 S_ij - lse_row_i - lse_col_j. One pass over blocks of rows, each held
+    transposed, (S, rows), so that every reduction runs along contiguous memory, gives both
+    log-sum-exps and, as lse_row is complete for the rows of a block, the column maxima and
+    argmaxima. Row maxima need the complete lse_col: with ``threshold`` they are computed only
+    for the rows a mutual match above it can use (the argmax rows of the columns whose maximum
+    exceeds it; the others keep row_max 0), otherwise for all rows in a second pass.
+    """
+    length, s = len(f0), len(f1)
+    f0s = f0 * (1.0 / (f0.shape[-1] * temperature))  # the scale of :func:`similarity`
+    lse_row = f0.new_empty(length, dtype=torch.float32)  # float32 statistics under autocast too
+    lse_col = lse_row.new_full((s,), float("-inf"))
+    col_best = lse_col.clone()  # max_i 2 S_ij - lse_row_i
+    col_arg = f0.new_zeros(s, dtype=torch.long)
     n_max = min(block, length)
     sim_buf = lse_row.new_empty(s * n_max)  # reused blocks: no page faults of fresh allocations
     e_buf = lse_row.new_empty(s * n_max)
-    for bi in range(b):
-        for i, j in _row_blocks(length, block):
-            sim_t = sim_buf[:s * (j - i)].view(s, j - i)
-            if f0s.dtype == torch.float32:
-                torch.mm(f1[bi], f0s[bi, i:j].t(), out=sim_t)  # (S, n): S_ij transposed
-            else:  # autocast
-                sim_t.copy_(torch.mm(f1[bi], f0s[bi, i:j].t()))
-            if mask0 is not None:
-                sim_t.masked_fill_(~(mask1[bi, :, None] & mask0[bi, None, i:j]), fill)
-            row_m = sim_t.amax(dim=0)  # (n,)
-            e = torch.sub(sim_t, row_m, out=e_buf[:s * (j - i)].view(s, j - i)).exp_()
-            lse_row[bi, i:j] = e.sum(dim=0).log_().add_(row_m)
-            lse_col[bi] = torch.logaddexp(lse_col[bi], _column_logsumexp(sim_t, e, row_m))
-            t = sim_t.mul_(2).sub_(lse_row[bi, i:j])  # in place: 2 S - lse_row
-            bmax, barg = t.max(dim=1)
-            better = bmax > col_best[bi]
-            col_best[bi] = torch.where(better, bmax, col_best[bi])
-            col_arg[bi] = torch.where(better, barg + i, col_arg[bi])
+
+    def scores(a: Tensor, b: Tensor) -> Tensor:
+        out = sim_buf[:len(a) * len(b)].view(len(a), len(b))
+        if a.dtype == torch.float32:
+            return torch.mm(a, b.t(), out=out)
+        return out.copy_(torch.mm(a, b.t()))  # autocast
+
+    for i, j in _row_blocks(length, block):
+        sim_t = scores(f1, f0s[i:j])  # (S, n): S_ij transposed
+        row_m = sim_t.amax(dim=0)  # (n,)
+        e = torch.sub(sim_t, row_m, out=e_buf[:s * (j - i)].view(s, j - i)).exp_()
+        lse_row[i:j] = e.sum(dim=0).log_().add_(row_m)
+        lse_col = torch.logaddexp(lse_col, _column_logsumexp(sim_t, e, row_m))
+        bmax, barg = sim_t.mul_(2).sub_(lse_row[i:j]).max(dim=1)  # in place: 2 S - lse_row
+        better = bmax > col_best
+        col_best = torch.where(better, bmax, col_best)
+        col_arg = torch.where(better, barg + i, col_arg)
     del e_buf
-    col_max = (col_best - lse_col).exp()
-    if mask1 is not None:  # padded cells carry no confidence
-        col_max = col_max * mask1
+    col_max = (col_best - lse_col).exp_()
     row_max = torch.full_like(lse_row, float("-inf"))
-    row_arg = f0.new_zeros(b, length, dtype=torch.long)
-    for bi in range(b):
-        if threshold is None:
-            rows = torch.arange(length, device=f0.device)
-        else:
-            keep = col_max[bi] > threshold
-            rows = torch.unique(col_arg[bi][keep])
-        for i, j in _row_blocks(len(rows), block):
-            r = rows[i:j]
-            logp = sim_buf[:s * (j - i)].view(j - i, s)
-            if f0s.dtype == torch.float32:
-                torch.mm(f0s[bi, r], f1[bi].t(), out=logp)  # (n, S)
-            else:
-                logp.copy_(torch.mm(f0s[bi, r], f1[bi].t()))
-            if mask0 is not None:
-                logp.masked_fill_(~(mask0[bi, r, None] & mask1[bi, None, :]), fill)
-            logp.mul_(2).sub_(lse_row[bi, r, None]).sub_(lse_col[bi])
-            row_max[bi, r], row_arg[bi, r] = logp.max(dim=1)
-    row_max = row_max.exp()
-    if mask0 is not None:
-        row_max = row_max * mask0
-    return {"row_max": row_max, "row_arg": row_arg, "col_max": col_max, "col_arg": col_arg}
+    row_arg = f0.new_zeros(length, dtype=torch.long)
+    rows = (torch.arange(length, device=f0.device) if threshold is None
+            else torch.unique(col_arg[col_max > threshold]))
+    for i, j in _row_blocks(len(rows), block):
+        r = rows[i:j]
+        logp = scores(f0s[r], f1)  # (n, S)
+        logp.mul_(2).sub_(lse_row[r, None]).sub_(lse_col)
+        row_max[r], row_arg[r] = logp.max(dim=1)
+    return row_max.exp_(), row_arg, col_max, col_arg
 
 
 def border_mask(hw: tuple[int, int], border: int, mask: Tensor | None, batch: int,

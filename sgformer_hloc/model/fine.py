@@ -40,16 +40,22 @@ class FinePreprocess(nn.Module):
                 nn.init.kaiming_normal_(p, mode="fan_out", nonlinearity="relu")
 
     def forward(self, fine0: Tensor, fine1: Tensor, coarse0: Tensor, coarse1: Tensor,
-                data: dict) -> tuple[Tensor, Tensor]:
-        """fine maps (B, d_f, Hf, Wf); coarse tokens (B, L, d_c). -> windows (M, w^2, d_f) each."""
+                data: dict, head: nn.Module | None = None) -> tuple[Tensor, Tensor]:
+        """fine maps (B, d_f, Hf, Wf); coarse tokens (B, L, d_c). -> windows (M, w^2, d_f) each.
+
+        ``head``: fine0/fine1 are the input of this fine head (the FPN's ``Refine``), whose
+        ``windows`` computes the windows from it (inference: the fine map is never made whole).
+        """
         b_ids, i_ids, j_ids = data["b_ids"], data["i_ids"], data["j_ids"]
-        ww, c = self.window**2, fine0.shape[1]
+        c = self.merge_feat.out_features
+        ww = self.window**2
         if len(b_ids) == 0:
             empty = fine0.new_empty(0, ww, c)
             return empty, empty
         stride = data["hw0_f"][0] // data["hw0_c"][0]
-        w0 = gather_windows(fine0, b_ids, i_ids, data["hw0_c"][1], self.window, stride)
-        w1 = gather_windows(fine1, b_ids, j_ids, data["hw1_c"][1], self.window, stride)
+        cut = gather_windows if head is None else head.windows
+        w0 = cut(fine0, b_ids, i_ids, data["hw0_c"][1], self.window, stride)
+        w1 = cut(fine1, b_ids, j_ids, data["hw1_c"][1], self.window, stride)
         c_both = self.down_proj(torch.cat([coarse0[b_ids, i_ids], coarse1[b_ids, j_ids]]))
         w_both = torch.cat([w0, w1])
         w_both = self.merge_feat(torch.cat([w_both, c_both[:, None].expand(-1, ww, -1)], dim=-1))

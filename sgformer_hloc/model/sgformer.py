@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .backbone import Backbone, downsample_mask
+from .backbone import Backbone, FastInference, downsample_mask
 from .coarse import CoarseMatching
 from .fine import FineMatching, FinePreprocess
 
@@ -45,6 +45,8 @@ default_conf: dict = {
     "max_num_matches": None,
     "train_coarse_percent": 0.3,
     "train_pad_num_gt_min": 200,
+    # speed (never change what is computed, beyond float rounding)
+    "fast_inference": True,  # in-place inference paths of the backbone (False: the plain ones)
     # memory
     "coarse_block_rows": 256,  # rows of the score matrix per dual-softmax block (cache-sized)
     "max_coarse_tokens": 16384,  # per image: 1024 x 1024 px; beyond: error or downscale
@@ -63,6 +65,9 @@ PRESETS: dict[str, dict] = {
         "d_fine": 64,
     },
 }
+
+# Keys of speed and memory alone: the current defaults apply, never a checkpoint's stored value.
+RUNTIME_KEYS = ("fast_inference", "coarse_block_rows")
 
 # Keys that change the weights; everything else may differ between a checkpoint and its use.
 ARCH_KEYS = ("dims", "heads", "tsa_depths", "attn_layers", "tsa_attention", "tsa_rope", "struct_dim",
@@ -94,6 +99,9 @@ class SGFormer(nn.Module):
         if c["coarse_scale"] != 8 or c["fine_scale"] != 2:
             raise ValueError("the backbone produces coarse 1/8 and fine 1/2 features")
         self.backbone = Backbone(c)
+        for module in self.backbone.modules():
+            if isinstance(module, FastInference):
+                module.fast = c["fast_inference"]
         self.coarse_matching = CoarseMatching(c)
         self.fine_preprocess = FinePreprocess(c["d_coarse"], c["d_fine"], c["fine_window"])
         self.fine_matching = FineMatching(c["fine_window"], c["fine_scale"])
@@ -144,7 +152,9 @@ class SGFormer(nn.Module):
                                     if m is None else m.bool())
             mask = torch.cat([F.pad(full(mask0, h0, w0), (0, wp - w0, 0, hp - h0)),
                               F.pad(full(mask1, h1, w1), (0, wp - w1, 0, hp - h1))])
-        coarse, fine = self.backbone(images, mask)
+        # inference: the fine map is computed only in the windows that the matches read
+        sparse_fine = self.conf["fast_inference"] and not torch.is_grad_enabled()
+        coarse, fine = self.backbone(images, mask, fine_input=sparse_fine)
         hc, wc = coarse.shape[-2:]
         data.update(hw0_i=(h0, w0), hw1_i=(h1, w1), hw0_c=(hc, wc), hw1_c=(hc, wc),
                     hw0_f=tuple(fine.shape[-2:]), hw1_f=tuple(fine.shape[-2:]))
@@ -155,7 +165,8 @@ class SGFormer(nn.Module):
         data.update(mask_c0=mc0, mask_c1=mc1)
         self.coarse_matching(c0, c1, data, mc0, mc1, all_rows=return_heatmaps)
         f0, f1 = fine.chunk(2)
-        win0, win1 = self.fine_preprocess(f0, f1, c0, c1, data)
+        win0, win1 = self.fine_preprocess(f0, f1, c0, c1, data,
+                                          self.backbone.fpn.out1 if sparse_fine else None)
         self.fine_matching(win0, win1, data)
         pred = ~data["gt_mask"]
         out = {"keypoints0": data["mkpts0_f"][pred], "keypoints1": data["mkpts1_f"][pred],
