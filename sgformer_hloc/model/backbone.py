@@ -203,28 +203,30 @@ class AttentionBlock(FastInference, nn.Module):
 
     def _forward_inference(self, x: Tensor, mask: Tensor | None) -> Tensor:
         """Residual sums in place; cross-attention as one SDPA call per direction on the halves
-        of Q and KV (no swapped copy of the tokens); with padding, each image attends to its
-        valid keys only (the masked ones weigh exactly 0), one call per image."""
+        of Q and KV (no swapped copy of the tokens). With padding, one call per image: keys are
+        its valid cells only (masked keys weigh exactly 0), queries the valid cells and their
+        8-neighbours, the only padded cells whose output reaches a valid one (through the 3x3
+        depth-wise conv of the MLP; the stage zeroes the rest before its next block)."""
         b, h, w, c = x.shape
         y = self.norm1(x).reshape(b, h * w, c)
         q = self.q(y).view(b, -1, self.heads, c // self.heads)
         k, v = self.kv(y).view(b, -1, 2, self.heads, c // self.heads).unbind(2)
-        m = None if mask is None else mask.flatten(1)
-        if m is None and not self.cross:
+        half = b // 2
+        if mask is None and not self.cross:
             msg = softmax_attention(q, k, v).contiguous()
+        elif mask is None:
+            msg = torch.cat([softmax_attention(q[:half], k[half:], v[half:]),
+                             softmax_attention(q[half:], k[:half], v[:half])])
         else:
-            other = [(i + b // 2) % b if self.cross else i for i in range(b)]
-            msg = torch.cat([softmax_attention(q[i:i + 1], *self._valid_keys(k, v, m, j))
-                             for i, j in enumerate(other)])
+            keys = mask.flatten(1)
+            reach = F.max_pool2d(mask[:, None].float(), 3, 1, 1)[:, 0].flatten(1) > 0
+            msg = q.new_zeros(q.shape)
+            for i in range(b):
+                j = (i + half) % b if self.cross else i
+                rows, cols = reach[i].nonzero()[:, 0], keys[j].nonzero()[:, 0]
+                msg[i, rows] = softmax_attention(q[i:i + 1, rows], k[j:j + 1, cols], v[j:j + 1, cols])[0]
         x = self.proj(msg.view(b, h, w, c)).add_(x)
         return self.mlp(self.norm2(x)).add_(x)
-
-    @staticmethod
-    def _valid_keys(k: Tensor, v: Tensor, m: Tensor | None, j: int) -> tuple[Tensor, Tensor]:
-        if m is None:
-            return k[j:j + 1], v[j:j + 1]
-        keep = m[j].nonzero()[:, 0]
-        return k[j:j + 1, keep], v[j:j + 1, keep]
 
 
 class Stage(nn.Module):
