@@ -1,11 +1,23 @@
 """Speed, memory and FLOPs of SGFormer (outdoor, tiny) against kornia's LoFTR architecture.
 
-Same 640x480 gray pair, same process, same thread count; rounds interleave the models so that
-machine noise hits all of them alike. Peak memory is measured per model in a fresh subprocess
-(peak RSS is a per-process high-water mark). Random weights for all: speed does not depend on
-them, except through the number of coarse matches that reach the fine stage (printed).
+Every size (``--sizes``, default 640x480 and 1024x768) and thread count (``--threads``, default 1
+and 2) runs all models in one process, in interleaved rounds, so that machine noise hits all of
+them alike. Rows:
 
-    python benchmarks/speed.py [--runs 5] [--threads 2] [--size 640 480]
+- ``loftr``, ``sgformer-outdoor``, ``sgformer-tiny``: random weights on one rendered gray pair.
+  Random weights find no coarse match, so their fine stages cost nothing here.
+- ``sgformer-tiny:demo``: the shipped weights (``demo.pt``) on a real pair (the MegaDepth
+  sample pair of ../shared/data, else a rendered town square), both images centre-cropped to
+  the size's aspect and resized to it: coarse and fine matching do real work.
+- ``xfeat``, ``disk_lg`` (when installed, see README "Baselines"): ``match()`` on the same real
+  pair, both detections included.
+
+Columns: median s / pair, ratio to LoFTR, GFLOP per pair (``torch.utils.flop_counter``: matmuls
+and convolutions), GFLOP/s, its share of the fp32 matmul peak measured in the same run (2048^2
+``torch.mm``), peak RSS (VmHWM of a fresh subprocess running the model twice: the high-water
+mark is per process) and matches. After the table, where the time goes in SGFormer's forward.
+
+    python benchmarks/speed.py [--runs 3] [--threads 1,2] [--sizes 640x480,1024x768]
 
 ``--end-to-end``: instead, ``matcher.match(image0, image1)`` of :mod:`sgformer_hloc.matchers` on a
 real pair (default: the MegaDepth sample pair of ../shared/data, else a rendered pair) at
@@ -27,10 +39,13 @@ import time
 import warnings
 from collections import defaultdict
 from pathlib import Path
+from typing import Callable
 
+import numpy as np
 import torch
 
-MODELS = ("loftr", "sgformer-outdoor", "sgformer-tiny")
+MODELS = ("loftr", "sgformer-outdoor", "sgformer-tiny", "sgformer-tiny:demo")
+PEERS = ("xfeat", "disk_lg")
 
 
 def build(name: str) -> tuple[torch.nn.Module, dict[str, torch.nn.Module]]:
@@ -47,12 +62,14 @@ def build(name: str) -> tuple[torch.nn.Module, dict[str, torch.nn.Module]]:
         return model, parts
     import sgformer_hloc
 
-    model = sgformer_hloc.build_model(preset=name.split("-")[1])
+    preset, _, weights = name.split("-")[1].partition(":")
+    model = (sgformer_hloc.build_model(weights=weights) if weights else
+             sgformer_hloc.build_model(preset=preset))
     bb = model.backbone
     parts = {"stage 1 (TSA, 1/2)": bb.stages[0], "stage 2 (TSA, 1/4)": bb.stages[1],
              "stage 3 (self/cross, 1/8)": bb.stages[2], "stage 4 (self/cross, 1/16)": bb.stages[3],
              "FPN": bb.fpn, "coarse matching": model.coarse_matching,
-             "fine preprocess": model.fine_preprocess, "fine matching": model.fine_matching}
+             "fine windows + preprocess": model.fine_preprocess, "fine matching": model.fine_matching}
     return model, parts
 
 
@@ -60,6 +77,49 @@ def pair(width: int, height: int) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
     base = torch.nn.functional.avg_pool2d(torch.rand(1, 1, height, width + 32, generator=g), 5, 1, 2)
     return {"image0": base[..., :width].contiguous(), "image1": base[..., 32:].contiguous()}
+
+
+def fit(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Centre-crop to the aspect of (width, height), then resize to it."""
+    import cv2
+
+    h, w = image.shape[:2]
+    if w * height > h * width:
+        cw = round(h * width / height)
+        image = image[:, (w - cw) // 2:(w - cw) // 2 + cw]
+    else:
+        ch = round(w * height / width)
+        image = image[(h - ch) // 2:(h - ch) // 2 + ch]
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def runner(name: str, width: int, height: int) -> tuple[Callable[[], int], dict, torch.nn.Module | None]:
+    """A callable running one pair through ``name`` (returns its match count), the parts to time
+    and the torch module (None for the peers)."""
+    if name in PEERS:
+        from sgformer_hloc import matchers
+
+        _, im0, im1 = real_pair()
+        im0, im1 = fit(im0, width, height), fit(im1, width, height)
+        m = matchers.load(name, resize_max=max(width, height))
+
+        def run_peer() -> int:
+            getattr(m, "_cache", {}).clear()  # sparse baselines cache detections by content
+            return len(m.match(im0, im1)["scores"])
+        return run_peer, {}, None
+    model, parts = build(name)
+    if ":" in name:
+        from sgformer_hloc.images import image_to_tensor, to_gray
+
+        _, im0, im1 = real_pair()
+        data = {f"image{i}": image_to_tensor(fit(to_gray(im), width, height)) for i, im in enumerate((im0, im1))}
+    else:
+        data = pair(width, height)
+
+    def run_model() -> int:
+        with torch.inference_mode():
+            return len(model(dict(data))["keypoints0"])
+    return run_model, parts, model
 
 
 def attach_timers(parts: dict[str, torch.nn.Module], sink: dict[str, float]) -> None:
@@ -74,22 +134,33 @@ def attach_timers(parts: dict[str, torch.nn.Module], sink: dict[str, float]) -> 
         module.register_forward_hook(post)
 
 
-def count_flops(model: torch.nn.Module, data: dict) -> int:
+def count_flops(run: Callable[[], int]) -> int:
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter, torch.inference_mode():
-        model(dict(data))
+    with FlopCounterMode(display=False) as counter:
+        run()
     return counter.get_total_flops()
+
+
+def matmul_peak(threads: int, n: int = 2048, repeats: int = 5) -> float:
+    """Best fp32 ``torch.mm`` GFLOP/s of an n x n product on ``threads`` threads."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
 
 
 def worker(name: str, width: int, height: int, threads: int) -> None:
     """Subprocess: build, run twice, print peak RSS (MB) as JSON."""
     torch.set_num_threads(threads)
-    model, _ = build(name)
-    data = pair(width, height)
-    with torch.inference_mode():
-        for _ in range(2):
-            model(dict(data))
+    run, _, _ = runner(name, width, height)
+    for _ in range(2):
+        run()
     # VmHWM, not ru_maxrss: the latter keeps the parent's high-water mark across fork + exec
     status = Path("/proc/self/status").read_text()
     peak = int(next(line for line in status.splitlines() if line.startswith("VmHWM")).split()[1]) / 1024
@@ -139,12 +210,74 @@ def end_to_end(specs: list[str], runs: int, resize_max: int) -> None:
               f"| {spec} | {med:.2f} | - | {counts[spec]} |")
 
 
+def bench_size(names: list[str], width: int, height: int, threads: list[int], runs: int) -> None:
+    """All tables of one size: every thread count, then where the time goes (most threads)."""
+    built = {n: runner(n, width, height) for n in names}
+    sinks = {n: {} for n in names}
+    for n, (_, parts, _) in built.items():
+        attach_timers(parts, sinks[n])
+    flops = {}
+    for n, (run, _, _) in built.items():
+        try:
+            flops[n] = count_flops(run)
+        except Exception:  # a peer op the counter cannot trace
+            flops[n] = None
+    peak = {}
+    for n in names:
+        res = subprocess.run([sys.executable, __file__, "--worker", n, "--sizes", f"{width}x{height}",
+                              "--threads", str(max(threads))], capture_output=True, text=True, check=True)
+        peak[n] = json.loads(res.stdout.strip().splitlines()[-1])["peak_rss_mb"]
+    label = real_pair()[0]
+    for t in threads:
+        torch.set_num_threads(t)
+        times, parts_time, matches = defaultdict(list), {n: defaultdict(list) for n in names}, {}
+        for n, (run, _, _) in built.items():  # warm-up
+            matches[n] = run()
+        for _ in range(runs):
+            for n, (run, _, _) in built.items():
+                sinks[n].clear()
+                start = time.perf_counter()
+                run()
+                times[n].append(time.perf_counter() - start)
+                for part, sec in sinks[n].items():
+                    parts_time[n][part].append(sec)
+        mm = matmul_peak(t)
+        base = statistics.median(times["loftr"]) if "loftr" in times else None
+        print(f"\n{width}x{height}, {t} thread{'s' if t > 1 else ''}, median of {runs} runs, torch "
+              f"{torch.__version__}; fp32 matmul peak {mm:.0f} GFLOP/s; real pair: {label}\n")
+        print("| model | weights, pair | params | s / pair | ratio to LoFTR | GFLOP / pair | GFLOP/s | "
+              "share of matmul peak | peak RSS (MB) | matches |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for n in names:
+            med = statistics.median(times[n])
+            module = built[n][2]
+            params = f"{sum(p.numel() for p in module.parameters()) / 1e6:.2f} M" if module is not None else "-"
+            what = ("shipped, real" if ":" in n else "pretrained, real" if n in PEERS else "random, rendered")
+            ratio = f"{med / base:.2f}" if base else "-"
+            gf = flops[n] / 1e9 if flops[n] is not None else None
+            cols = (f"{gf:.1f} | {gf / med:.1f} | {100 * gf / med / mm:.0f}%" if gf is not None else "- | - | -")
+            print(f"| {n} | {what} | {params} | {med:.2f} | {ratio} | {cols} | {peak[n]:.0f} | {matches[n]} |")
+        if t != max(threads):
+            continue
+        for n in names:
+            if not parts_time[n] or n == "loftr" and width > 640:
+                continue
+            med = statistics.median(times[n])
+            print(f"\n{n} at {width}x{height}, {t} threads: where the time goes (median s, share)\n")
+            print("| part | s | share |")
+            print("|---|---|---|")
+            for part, vals in parts_time[n].items():
+                sec = statistics.median(vals)
+                print(f"| {part} | {sec:.3f} | {100 * sec / med:.0f}% |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=int, default=5, help="timed runs per model (default: 5)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (default: 2)")
-    parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
-    parser.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of " + ",".join(MODELS))
+    parser.add_argument("--runs", type=int, default=3, help="timed runs per model (default: 3)")
+    parser.add_argument("--threads", default="1,2", help="comma-separated torch thread counts (default: 1,2)")
+    parser.add_argument("--sizes", default="640x480,1024x768", help="comma-separated WxH (default: 640x480,1024x768)")
+    parser.add_argument("--models", default=None,
+                        help="comma-separated subset of " + ",".join(MODELS + PEERS) + " (default: all, peers when installed)")
     parser.add_argument("--end-to-end", action="store_true",
                         help="time matchers.load(...).match() on a real pair instead (see above)")
     parser.add_argument("--matchers", default=None,
@@ -152,60 +285,25 @@ def main() -> None:
     parser.add_argument("--resize-max", type=int, default=640, help="--end-to-end: longest side (default: 640)")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    w, h = args.size
+    threads = [int(t) for t in args.threads.split(",")]
+    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
     if args.end_to_end:
         from sgformer_hloc import baselines
 
-        torch.set_num_threads(args.threads)
+        torch.set_num_threads(max(threads))
         specs = (args.matchers.split(",") if args.matchers else
                  ["sgformer", "sift"] + [b for b in baselines.NAMES if baselines.available(b)])
         return end_to_end(specs, args.runs, args.resize_max)
     if args.worker:
-        return worker(args.worker, w, h, args.threads)
-    torch.set_num_threads(args.threads)
-    names = args.models.split(",")
-    data = pair(w, h)
-    built = {n: build(n) for n in names}
-    times, parts_time, matches = defaultdict(list), {n: defaultdict(list) for n in names}, {}
-    sinks = {n: {} for n in names}
-    for n, (model, parts) in built.items():
-        attach_timers(parts, sinks[n])
-        with torch.inference_mode():  # warm-up
-            matches[n] = len(model(dict(data))["keypoints0"])
-    for _ in range(args.runs):
-        for n, (model, _) in built.items():
-            sinks[n].clear()
-            with torch.inference_mode():
-                t = time.perf_counter()
-                model(dict(data))
-                times[n].append(time.perf_counter() - t)
-            for label, sec in sinks[n].items():
-                parts_time[n][label].append(sec)
-    flops = {n: count_flops(built[n][0], data) for n in names}
-    peak = {}
-    for n in names:
-        res = subprocess.run([sys.executable, __file__, "--worker", n, "--size", str(w), str(h),
-                              "--threads", str(args.threads)], capture_output=True, text=True, check=True)
-        peak[n] = json.loads(res.stdout.strip().splitlines()[-1])["peak_rss_mb"]
-    base = statistics.median(times["loftr"]) if "loftr" in times else None
-    print(f"\n{w}x{h} gray pair, {args.threads} threads, median of {args.runs} runs, "
-          f"torch {torch.__version__}\n")
-    print("| model | params | s / pair | ratio to LoFTR | GFLOP / pair | GFLOP/s | peak RSS (MB) | coarse matches |")
-    print("|---|---|---|---|---|---|---|---|")
-    for n in names:
-        med = statistics.median(times[n])
-        params = sum(p.numel() for p in built[n][0].parameters())
-        ratio = f"{med / base:.2f}" if base else "-"
-        print(f"| {n} | {params / 1e6:.2f} M | {med:.2f} | {ratio} | {flops[n] / 1e9:.1f} | "
-              f"{flops[n] / 1e9 / med:.1f} | {peak[n]:.0f} | {matches[n]} |")
-    for n in names:
-        med = statistics.median(times[n])
-        print(f"\n{n}: where the time goes (median s, share of the forward)\n")
-        print("| part | s | share |")
-        print("|---|---|---|")
-        for label, vals in parts_time[n].items():
-            s = statistics.median(vals)
-            print(f"| {label} | {s:.3f} | {100 * s / med:.0f}% |")
+        return worker(args.worker, *sizes[0], threads[0])
+    if args.models:
+        names = args.models.split(",")
+    else:
+        from sgformer_hloc import baselines
+
+        names = list(MODELS) + [p for p in PEERS if baselines.available(p)]
+    for w, h in sizes:
+        bench_size(names, w, h, threads, args.runs)
 
 
 if __name__ == "__main__":
