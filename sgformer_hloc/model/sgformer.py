@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import copy
 import logging
+import os
+import shutil
 
 import torch
 import torch.nn.functional as F
@@ -47,6 +49,7 @@ default_conf: dict = {
     "train_pad_num_gt_min": 200,
     # speed (never change what is computed, beyond float rounding)
     "fast_inference": True,  # in-place inference paths of the backbone (False: the plain ones)
+    "compile": None,  # torch.compile the backbone stages and FPN: None = $SGFORMER_HLOC_COMPILE == "1"
     # memory
     "coarse_block_rows": 256,  # rows of the score matrix per dual-softmax block (cache-sized)
     "max_coarse_tokens": 16384,  # per image: 1024 x 1024 px; beyond: error or downscale
@@ -67,7 +70,7 @@ PRESETS: dict[str, dict] = {
 }
 
 # Keys of speed and memory alone: the current defaults apply, never a checkpoint's stored value.
-RUNTIME_KEYS = ("fast_inference", "coarse_block_rows")
+RUNTIME_KEYS = ("fast_inference", "compile", "coarse_block_rows")
 
 # Keys that change the weights; everything else may differ between a checkpoint and its use.
 ARCH_KEYS = ("dims", "heads", "tsa_depths", "attn_layers", "tsa_attention", "tsa_rope", "struct_dim",
@@ -115,6 +118,40 @@ class SGFormer(nn.Module):
             raise ValueError(f"images must have 1 or 3 channels, got shape {tuple(image.shape)}")
         return image
 
+    def compile_backbone(self) -> bool:
+        """Compile the backbone's stages and FPN in place (``nn.Module.compile``: the state dict
+        keeps its keys) when the conf (or ``$SGFORMER_HLOC_COMPILE=1``) asks and a C++ compiler is
+        present; otherwise, or if compiling fails, say so in one log line and stay eager. Each new
+        input size compiles anew (tens of seconds): worth it for long runs at one size."""
+        if getattr(self, "_compile_state", None) is not None:
+            return self._compile_state
+        want = self.conf["compile"]
+        want = os.environ.get("SGFORMER_HLOC_COMPILE", "0") == "1" if want is None else bool(want)
+        self._compile_state = False
+        if not want:
+            return False
+        cxx = os.environ.get("CXX") or next((c for c in ("g++", "c++", "clang++") if shutil.which(c)), None)
+        if not cxx or not shutil.which(cxx):
+            logger.warning("compile requested but no C++ compiler found (set CXX): running eager.")
+            return False
+        for module in [*self.backbone.stages, self.backbone.fpn]:
+            module.compile(dynamic=False)
+        self._compile_state = True
+        return True
+
+    def _backbone(self, images: Tensor, mask: Tensor | None, fine_input: bool) -> tuple[Tensor, Tensor]:
+        if self.training or not self.compile_backbone():
+            return self.backbone(images, mask, fine_input=fine_input)
+        try:
+            return self.backbone(images, mask, fine_input=fine_input)
+        except Exception as err:  # inductor / compiler failure: eager from now on
+            logger.warning("torch.compile failed (%s: %s): running eager.", type(err).__name__,
+                           str(err).splitlines()[0] if str(err) else "")
+            for module in [*self.backbone.stages, self.backbone.fpn]:
+                module._compiled_call_impl = None
+            self._compile_state = False
+            return self.backbone(images, mask, fine_input=fine_input)
+
     def _check_size(self, h: int, w: int) -> float:
         """Returns the downscale factor (1 if none) for an (h, w) input, or raises."""
         tokens = (h // 8) * (w // 8)
@@ -154,7 +191,7 @@ class SGFormer(nn.Module):
                               F.pad(full(mask1, h1, w1), (0, wp - w1, 0, hp - h1))])
         # inference: the fine map is computed only in the windows that the matches read
         sparse_fine = self.conf["fast_inference"] and not torch.is_grad_enabled()
-        coarse, fine = self.backbone(images, mask, fine_input=sparse_fine)
+        coarse, fine = self._backbone(images, mask, sparse_fine)
         hc, wc = coarse.shape[-2:]
         data.update(hw0_i=(h0, w0), hw1_i=(h1, w1), hw0_c=(hc, wc), hw1_c=(hc, wc),
                     hw0_f=tuple(fine.shape[-2:]), hw1_f=tuple(fine.shape[-2:]))
