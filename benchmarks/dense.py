@@ -1,9 +1,12 @@
 """Throughput of hloc-style dense matching (``sgformer_hloc.dense.main``).
 
-Renders a small synthetic scene (``sgformer_hloc.synthetic``), then runs the reference pass with the
-``tiny`` preset (random weights unless ``--weights``) and reports pairs/s and the share of the wall
-time spent outside the network forward (image decoding stalls, aggregation, HDF5 writing, setup;
-target <= 10 %). Prints a markdown table.
+Renders a small synthetic scene (``sgformer_hloc.synthetic``), then runs the reference pass of each
+``--matchers`` entry (default ``sgformer,sift``) through the same ``dense.main`` at the
+``sgformer_aachen`` conf (1024 px): SGFormer with the shipped weights (``--weights``, default
+``demo``; ``--weights none`` for the ``--preset`` with random weights), OpenCV SIFT through the same
+aggregation (``matching.matching_setup``). Reports pairs/s and the share of the wall time spent
+outside the matcher's forward (image decoding stalls, aggregation, HDF5 writing, setup; target
+<= 10 %), one column per matcher. Prints a markdown table.
 
     python benchmarks/dense.py                      # 20 pairs, 1024 px, 2 threads
     python benchmarks/dense.py --pairs 40 --threads 4 --num-workers 2 --device cuda
@@ -66,19 +69,23 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument("--num-workers", type=int, default=None,
                         help="DataLoader workers (default: dense.default_num_workers())")
-    parser.add_argument("--preset", default="tiny")
-    parser.add_argument("--weights", default=None)
+    parser.add_argument("--preset", default="tiny", help="with --weights none: the random-weight preset")
+    parser.add_argument("--weights", default="demo", help="SGFormer checkpoint (default: demo, the shipped one)")
+    parser.add_argument("--matchers", default="sgformer,sift",
+                        help="comma-separated matchers of matching.matching_setup (default: sgformer,sift)")
     parser.add_argument("--device", default=None)
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--world-size", type=int, default=None,
                         help="compare 1 and N processes through torchrun (threads per process: "
                              "--threads, default 1 here)")
     args = parser.parse_args()
+    if str(args.weights).lower() == "none":
+        args.weights = None
     if args.world_size is not None and "--threads" not in sys.argv:
         args.threads = 1
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     torch.set_num_threads(args.threads)
-    from sgformer_hloc import confs, dense
+    from sgformer_hloc import dense
     from sgformer_hloc import io as hio
 
     tmp = tempfile.TemporaryDirectory() if args.workdir is None else None
@@ -96,37 +103,40 @@ def main() -> None:
         if tmp:
             tmp.cleanup()
         return
-    conf = confs["sgformer_aachen"]
-    conf["model"].update(weights=args.weights, preset=args.preset)
-    conf["preprocessing"]["resize_max"] = args.resize_max
-    out = root / "out"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        dense.main(conf, root / "pairs.txt", root / "images", out, num_workers=args.num_workers,
-                   device=args.device, overwrite=True)
-    s = dense.last_stats
+    from sgformer_hloc.matching import matching_setup
+
+    columns = {}
+    for name in args.matchers.split(","):
+        setup = matching_setup(name, "sgformer_aachen", weights=args.weights, preset=args.preset,
+                               resize_max=args.resize_max, device=args.device)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            dense.main(setup.conf, root / "pairs.txt", root / "images", root / f"out-{name}",
+                       num_workers=args.num_workers, device=args.device, overwrite=True,
+                       matcher=setup.hook)
+        columns[setup.label] = dense.last_stats
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     workers = dense.default_num_workers() if args.num_workers is None else args.num_workers
+    print(f"{device}, {args.threads} torch threads, {workers} decoding workers; images "
+          f"{args.size[0]} x {args.size[1]} -> resize_max {args.resize_max}; sgformer: "
+          f"{args.weights or args.preset + ' (random)'}\n")
     rows = [
-        ("device / torch threads / workers", f"{device} / {args.threads} / {workers}"),
-        ("preset / weights", f"{args.preset} / {args.weights or 'random'}"),
-        ("images (W x H) -> resize_max", f"{args.size[0]} x {args.size[1]} -> {args.resize_max}"),
-        ("pairs", f"{s.pairs_matched}"),
-        ("wall time of dense.main (s)", f"{s.wall:.2f}"),
-        ("pairs/s (matching loop)", f"{s.pairs_per_s:.2f}"),
-        ("pairs/s (whole run)", f"{s.pairs_matched / s.wall:.2f}"),
-        ("network forward (s)", f"{s.forward:.2f}"),
-        ("setup: pairs, image checks, journal (s)", f"{s.setup:.2f}"),
-        ("model build (s)", f"{s.model_build:.2f}"),
-        ("matching loop outside forward (s)", f"{s.matching - s.model_build - s.forward:.2f}"),
-        ("aggregation (s)", f"{s.aggregation:.2f}"),
-        ("HDF5 writing + commit (s)", f"{s.writing:.2f}"),
-        ("keypoints / image", f"{s.keypoints_per_image:.0f}"),
-        ("**share outside the forward**", f"**{100 * s.outside_forward:.1f} %** (target <= 10 %)"),
+        ("pairs", lambda s: f"{s.pairs_matched}"),
+        ("wall time of dense.main (s)", lambda s: f"{s.wall:.2f}"),
+        ("pairs/s (matching loop)", lambda s: f"{s.pairs_per_s:.3f}"),
+        ("pairs/s (whole run)", lambda s: f"{s.pairs_matched / s.wall:.3f}"),
+        ("matcher forward (s)", lambda s: f"{s.forward:.2f}"),
+        ("setup: pairs, image checks, journal (s)", lambda s: f"{s.setup:.2f}"),
+        ("model build (s)", lambda s: f"{s.model_build:.2f}"),
+        ("matching loop outside forward (s)", lambda s: f"{s.matching - s.model_build - s.forward:.2f}"),
+        ("aggregation (s)", lambda s: f"{s.aggregation:.2f}"),
+        ("HDF5 writing + commit (s)", lambda s: f"{s.writing:.2f}"),
+        ("keypoints / image", lambda s: f"{s.keypoints_per_image:.0f}"),
+        ("**share outside the forward**", lambda s: f"**{100 * s.outside_forward:.1f} %**"),
     ]
-    print("| quantity | value |\n|---|---|")
-    for k, v in rows:
-        print(f"| {k} | {v} |")
+    print("| quantity | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
+    for label, fmt in rows:
+        print(f"| {label} | " + " | ".join(fmt(st) for st in columns.values()) + " |")
     if tmp:
         tmp.cleanup()
 

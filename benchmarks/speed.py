@@ -12,8 +12,8 @@ them alike. Rows:
 - ``xfeat``, ``disk_lg`` (when installed, see README "Baselines"): ``match()`` on the same real
   pair, both detections included.
 
-Columns: median s / pair, ratio to LoFTR, GFLOP per pair (``torch.utils.flop_counter``: matmuls
-and convolutions), GFLOP/s, its share of the fp32 matmul peak measured in the same run (2048^2
+Columns: median s / pair, ratio to LoFTR, GFLOP per pair (``torch.utils.flop_counter``: matmuls,
+convolutions and attention), GFLOP/s, its share of the fp32 matmul peak measured in the same run (2048^2
 ``torch.mm``), peak RSS (VmHWM of a fresh subprocess running the model twice: the high-water
 mark is per process) and matches. After the table, where the time goes in SGFormer's forward.
 
@@ -134,10 +134,19 @@ def attach_timers(parts: dict[str, torch.nn.Module], sink: dict[str, float]) -> 
         module.register_forward_hook(post)
 
 
+def _sdpa_flops(query, key, value, *args, out_shape=None, **kwargs) -> int:
+    """Q K^T and P V of an SDPA call: 2 FLOPs per multiply-add."""
+    b, h, length, d = query
+    return 2 * b * h * length * key[-2] * (d + value[-1])
+
+
 def count_flops(run: Callable[[], int]) -> int:
+    """FLOPs of one call; the CPU flash-attention kernel, which the counter does not know,
+    is counted as its two matmuls."""
     from torch.utils.flop_counter import FlopCounterMode
 
-    with FlopCounterMode(display=False) as counter:
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _sdpa_flops}
+    with FlopCounterMode(display=False, custom_mapping=mapping) as counter:
         run()
     return counter.get_total_flops()
 

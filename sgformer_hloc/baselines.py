@@ -307,7 +307,10 @@ class LightGlueMatcher(SparseMatcher):
             extractor = lg.DISK(max_num_keypoints=max_keypoints)
         else:  # a fixed number of keypoints (top-k), as hloc's aliked-n16 conf
             extractor = lg.ALIKED(max_num_keypoints=max_keypoints, detection_threshold=-1)
+        flash = torch.backends.cuda.flash_sdp_enabled()
         glue = lg.LightGlue(features=features, filter_threshold=thr, flash=False)
+        # LightGlue(flash=False) switches flash SDPA off process-wide (the CPU kernel too): undo it
+        torch.backends.cuda.enable_flash_sdp(flash)
         super().__init__(spec, f"{features}_lg", resize_max, thr, max_keypoints, device)
         self.extractor = extractor.eval().to(self.device)
         self.glue = glue.eval().to(self.device)

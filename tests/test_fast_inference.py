@@ -131,3 +131,25 @@ def test_compile_without_a_compiler_logs_and_stays_eager(monkeypatch, caplog):
     assert "no C++ compiler" in caplog.text
     with torch.inference_mode():
         model({"image0": torch.rand(1, 1, 64, 64), "image1": torch.rand(1, 1, 64, 64)})
+
+
+def test_attention_keeps_its_fast_kernel_when_another_library_turns_flash_off():
+    """LightGlue(flash=False) calls torch.backends.cuda.enable_flash_sdp(False), which also turns
+    off the CPU flash kernel: SDPA then takes the math path (3-4x slower at 4800 tokens). Our
+    attention enables its backends per call."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sgformer_hloc.model.attention import softmax_attention
+
+    q = torch.randn(1, 64, 2, 8)
+    ref = softmax_attention(q, q, q)
+    before = torch.backends.cuda.flash_sdp_enabled()
+    torch.backends.cuda.enable_flash_sdp(False)
+    try:
+        with FlopCounterMode(display=False) as counter:
+            out = softmax_attention(q, q, q)
+        ops = {str(op) for op in counter.get_flop_counts().get("Global", {})}
+    finally:
+        torch.backends.cuda.enable_flash_sdp(before)
+    assert torch.allclose(out, ref, atol=1e-6)
+    assert not any("bmm" in op for op in ops), ops  # no math-path matmuls: the fused kernel ran

@@ -7,6 +7,13 @@ import functools
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.nn.attention import SDPBackend, sdpa_kernel
+
+# Every SDPA backend, enabled for our calls whatever the process-wide flags say: another library's
+# ``torch.backends.cuda.enable_flash_sdp(False)`` (LightGlue calls it when built without flash)
+# also turns off the CPU flash kernel, and SDPA then falls back to the math path, 3-4x slower here.
+_SDPA_BACKENDS = [SDPBackend.FLASH_ATTENTION, SDPBackend.EFFICIENT_ATTENTION,
+                  SDPBackend.CUDNN_ATTENTION, SDPBackend.MATH]
 
 
 def elu_feature_map(x: Tensor) -> Tensor:
@@ -68,8 +75,9 @@ def softmax_attention(q: Tensor, k: Tensor, v: Tensor, kv_mask: Tensor | None = 
     mask = None
     if kv_mask is not None:
         mask = kv_mask[:, None, None, :]  # (B, 1, 1, S), True = attend
-    out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                                         attn_mask=mask)
+    with sdpa_kernel(_SDPA_BACKENDS):
+        out = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                                             attn_mask=mask)
     return out.transpose(1, 2)
 
 
