@@ -572,6 +572,8 @@ class Trainer:
                                      train_summary={"step": self.step, "config": self.cfg})
         if d.is_main:
             self.plot()
+        if d.enabled:  # leave together: a rank tearing its process group down while rank 0 still
+            dist.barrier()  # writes final.pt was seen to abort ("terminate called ...") at exit
         logger.info("Stopped (%s) at step %d, epoch %d", reason, self.step, self.epoch)
         return TrainResult(self.step, self.epoch, reason, self.out, last, final, self.net, self.history)
 
