@@ -592,7 +592,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
                               camera_model, seed, camera_params)
         else:
             database_sift(database, image_dir, names, pairs_path, camera_mode, camera_model, seed,
-                          camera_params=camera_params)
+                          num_threads=num_threads, camera_params=camera_params)
         t_db = time.perf_counter() - t0
         verified = viewgraph.read_verified(database)
         filtered = None
@@ -686,7 +686,8 @@ def cli(argv: list[str] | None = None) -> dict:
     g.add_argument("--max-attempts", type=int, default=3,
                    help="mapping attempts from different initial pairs while images are missing (default: 3)")
     g.add_argument("--num-threads", type=int, default=1,
-                   help="mapping threads (default: 1, deterministic; more is faster, not reproducible)")
+                   help="threads of mapping and of SIFT extraction / matching / verification (default: 1, "
+                        "deterministic; more is faster, not reproducible)")
     parser.add_argument("--reference", type=Path, default=None,
                         help="reference cameras: a COLMAP model folder or a Middlebury *_par.txt; "
                              "camera errors after similarity alignment")

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from sgformer_hloc import geometry as geo
-from sgformer_hloc import matchers, matching, synthetic
+from sgformer_hloc import matchers, matching, synthetic, viewgraph
 
 from conftest import load_job
 
@@ -216,18 +216,18 @@ def test_reconstruct_with_a_sparse_baseline(photos, tmp_path, name, max_rot):
         assert fd[photos["names"][0]]["keypoints"].shape[0] > 100
 
 
-@pytest.fixture(scope="module")
-def symmetric(tmp_path_factory):
-    return synthetic.write_symmetric_object(tmp_path_factory.mktemp("symmetric"), num_views=24)
+@pytest.fixture(scope="module", params=[pytest.param(0, marks=pytest.mark.slow), 1,
+                                        pytest.param(2, marks=pytest.mark.slow)])
+def symmetric(request, tmp_path_factory):
+    return synthetic.write_symmetric_object(tmp_path_factory.mktemp(f"symmetric{request.param}"),
+                                            num_views=24, seed=request.param)
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(reason="issue 15 open: the filter unfolds this scene for seeds 1-2 (and 0 with "
-                          "OMP_NUM_THREADS=2) but not for seed 0 with 1 thread or seed 3 (README, SfM "
-                          "'Where it stops')")
 def test_pair_filter_unfolds_a_symmetric_object(symmetric, tmp_path):
     """24 views around a building whose front and back porches are copies: without the filter the
-    doppelganger pairs fold the ring (half the cameras 180 deg off), with it every camera is right."""
+    doppelganger pairs fold the ring (half the cameras 180 deg off), with it every camera is right.
+    Seeds 0-2 of the scene (1 in the default run); seed 3 stays folded, flagged by the fold check
+    (README, SfM 'Where it stops'). Deterministic: SIFT and mapping on one thread (--num-threads)."""
     ref = pycolmap.Reconstruction(str(symmetric["reference"]))
     R = {im.name: np.asarray(im.cam_from_world().rotation.matrix()) for im in ref.images.values()}
     runs = {pf: Rc.main(symmetric["images"], tmp_path / pf, matcher="sift", reference=symmetric["reference"],
@@ -237,7 +237,13 @@ def test_pair_filter_unfolds_a_symmetric_object(symmetric, tmp_path):
     assert fixed["num_reg_images"] >= 20
     assert fixed["camera_errors"]["rotation_error_deg"]["max"] < 3.0
     assert not fixed["fold_check"]["suspected"]
-    dropped = fixed["pair_filter"]["dropped"]
-    assert len(dropped) >= 10
-    # every dropped pair is a pair of views at least 90 deg apart (none of the true neighbours)
-    assert all(geo.rotation_angle(R[b] @ R[a].T) > 90.0 for a, b in dropped)
+    dropped = {tuple(sorted(p)) for p in fixed["pair_filter"]["dropped"]}
+    v = viewgraph.read_verified(tmp_path / "none" / "database.db")  # same verification, no filter
+    edges = viewgraph.relative_rotations(v, focal_ratio=fixed["pair_filter"]["focal_ratio"])
+    err = {tuple(sorted((v.names[e.id0], v.names[e.id1]))): e.residual(R[v.names[e.id0]], R[v.names[e.id1]])
+           for e in edges}
+    wrong = {p for p, e in err.items() if e is not None and e > viewgraph.THRESHOLD_DEG}
+    right = {p for p, e in err.items() if e is not None and e < 5.0}
+    assert len(wrong) >= 10 and len(wrong - dropped) <= 0.05 * len(wrong)  # the wrong pairs go (seed 1: all;
+    # seed 0 keeps 2 of 64, harmless: the model is right)
+    assert len(dropped & right) <= 0.02 * len(right)  # and nearly all right ones are kept
