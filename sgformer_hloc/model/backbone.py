@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .attention import apply_rope, linear_attention, rope_tables, softmax_attention
+from .fine import gather_windows
 
 
 class FastInference:
@@ -269,8 +270,6 @@ class Refine(FastInference, nn.Sequential):
         (window + 4)^2 patches of x, with the zeros of their padding (the head's output and its
         hidden map are zero outside the map) restored by masks. Same weights, same sums: the
         dense map equals it to float rounding, and only its windows are ever read."""
-        from .fine import gather_windows
-
         conv, bn, act, out = self
         size = window + 4
         m, c, (h, w) = len(b_ids), x.shape[1], x.shape[-2:]

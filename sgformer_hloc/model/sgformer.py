@@ -102,6 +102,7 @@ class SGFormer(nn.Module):
         if c["coarse_scale"] != 8 or c["fine_scale"] != 2:
             raise ValueError("the backbone produces coarse 1/8 and fine 1/2 features")
         self.backbone = Backbone(c)
+        self._compile_state: bool | None = None  # decided on the first inference call
         for module in self.backbone.modules():
             if isinstance(module, FastInference):
                 module.fast = c["fast_inference"]
@@ -123,7 +124,7 @@ class SGFormer(nn.Module):
         keeps its keys) when the conf (or ``$SGFORMER_HLOC_COMPILE=1``) asks and a C++ compiler is
         present; otherwise, or if compiling fails, say so in one log line and stay eager. Each new
         input size compiles anew (tens of seconds): worth it for long runs at one size."""
-        if getattr(self, "_compile_state", None) is not None:
+        if self._compile_state is not None:
             return self._compile_state
         want = self.conf["compile"]
         want = os.environ.get("SGFORMER_HLOC_COMPILE", "0") == "1" if want is None else bool(want)
@@ -134,10 +135,13 @@ class SGFormer(nn.Module):
         if not cxx or not shutil.which(cxx):
             logger.warning("compile requested but no C++ compiler found (set CXX): running eager.")
             return False
-        for module in [*self.backbone.stages, self.backbone.fpn]:
+        for module in self._compiled_parts():
             module.compile(dynamic=False)
         self._compile_state = True
         return True
+
+    def _compiled_parts(self) -> list[nn.Module]:
+        return [*self.backbone.stages, self.backbone.fpn]
 
     def _backbone(self, images: Tensor, mask: Tensor | None, fine_input: bool) -> tuple[Tensor, Tensor]:
         if self.training or not self.compile_backbone():
@@ -147,7 +151,7 @@ class SGFormer(nn.Module):
         except Exception as err:  # inductor / compiler failure: eager from now on
             logger.warning("torch.compile failed (%s: %s): running eager.", type(err).__name__,
                            str(err).splitlines()[0] if str(err) else "")
-            for module in [*self.backbone.stages, self.backbone.fpn]:
+            for module in self._compiled_parts():
                 module._compiled_call_impl = None
             self._compile_state = False
             return self.backbone(images, mask, fine_input=fine_input)
