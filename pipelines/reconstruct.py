@@ -27,12 +27,18 @@ Steps:
    (mapper, triangulator), so the same input gives the same model. If the largest model misses
    images, mapping is retried from other initial pairs (the verified pairs with most inliers, up to
    ``--max-attempts``; a retry grows one model from its pair) and the largest model (registered
-   images, then points) is kept; the summary says how many attempts it took. Sets under 10
-   images keep two-view tracks (COLMAP ignores them by default), without which a small set's
-   initial pair has too few points and COLMAP discards it.
-4b. **Fold check** (no reference needed): each registered camera's share of its verified pairs (by
-   inliers, filtered or not) whose two-view rotation agrees with the model; below one half, the
-   camera is reported as a suspected fold (log warning, ``summary.json`` ``fold_check``).
+   images, then points) is kept; the summary says how many attempts it took. Two-view tracks
+   (COLMAP ignores them by default) are kept for dense matches, whose keypoints are per pair (a
+   point of image B matched in A-B and in B-C rarely lands in one 1 px cell, so most true points
+   are two-view tracks: temple, 11 -> 14 of 16 views registered), and for any set under 10 images,
+   without which a small set's initial pair has too few points and COLMAP discards it.
+4b. **Fold check** (no reference needed): for each registered camera, the inlier mass of its
+   verified pairs (filtered or not) whose two-view rotation agrees with the model, against the most
+   that any one other orientation of that camera gets (the orientations its pairs imply); a camera
+   whose pairs agree better on another orientation than on the model's is reported as a suspected
+   fold (log warning, ``summary.json`` ``fold_check``). The wrong pairs of a symmetric scene each
+   imply a different orientation, so they outvote a right camera only together, which this rule
+   does not let them do.
 5. **Outputs** in OUT: the model (``cameras/images/points3D/frames/rigs.bin``), ``database.db``,
    ``summary.json`` and ``summary.md`` (registered images, points, mean track length, mean
    reprojection error, attempts, timings), ``model_top.png`` (points and cameras seen from above:
@@ -258,6 +264,16 @@ def camera_errors(rec: pycolmap.Reconstruction, reference: Mapping[str, np.ndarr
 # Database, verification, mapping
 # =============================================================================================
 SMALL_SET = 10  # images; below it, mapping keeps two-view tracks (see incremental_mapping)
+#: mapping options of dense matches (module docstring, step 4): per-pair keypoints, few long tracks
+DENSE_MAPPER = {"triangulation": {"ignore_two_view_tracks": False}}
+
+
+def merged_options(base: Mapping | None, update: Mapping | None) -> dict:
+    """``base`` updated by ``update``, one level of nested option groups merged, not replaced."""
+    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in (base or {}).items()}
+    for k, v in (update or {}).items():
+        out[k] = {**out[k], **v} if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def verification_options(seed: int) -> dict:
@@ -268,12 +284,7 @@ def mapper_options(seed: int, num_threads: int = 1, extra: Mapping | None = None
     opts = {"num_threads": int(num_threads), "random_seed": int(seed),
             "mapper": {"num_threads": int(num_threads), "random_seed": int(seed)},
             "triangulation": {"random_seed": int(seed)}}
-    for k, v in (extra or {}).items():
-        if isinstance(v, Mapping) and isinstance(opts.get(k), dict):
-            opts[k].update(v)
-        else:
-            opts[k] = v
-    return opts
+    return merged_options(opts, extra)
 
 
 def _reader_options(camera_model: str, camera_params: str | None) -> dict:
@@ -353,10 +364,8 @@ def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_imag
     # those two images) and drops a pair left with < abs_pose_min_num_inliers (30) points ("bad
     # initial pair"): in a small set most points are two-view tracks (4 maupertuis drone photos:
     # 14 points of 656 inliers, no model from either matcher), so small sets keep them.
-    base = {"min_model_size": min(10, max(2, num_images // 2)),
-            "triangulation": {"ignore_two_view_tracks": num_images >= SMALL_SET}}
-    for k, v in (options or {}).items():
-        base[k] = {**base[k], **v} if isinstance(v, Mapping) and isinstance(base.get(k), dict) else v
+    base = merged_options({"min_model_size": min(10, max(2, num_images // 2)),
+                           "triangulation": {"ignore_two_view_tracks": num_images >= SMALL_SET}}, options)
     for k in range(max(1, max_attempts)):
         opts = mapper_options(seed, num_threads, base)
         init = None
@@ -549,6 +558,8 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
         setup = setup or matching.matching_setup(matcher, conf_name, weights, preset,
                                                  rotation_tta=rotation_tta, resize_max=resize_max)
         label = setup.label
+    if setup is not None:  # the user's --mapper options win over the dense defaults
+        mapper = merged_options(DENSE_MAPPER, mapper)
     pair_list, strategy = make_pairs(names, pairs, image_dir, sfm_dir, num_matched, overlap, loop,
                                      exhaustive_max, seed)
     pairs_path = sfm_dir / f"pairs-{strategy}.txt"

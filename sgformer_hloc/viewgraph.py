@@ -18,9 +18,8 @@ carries the most inliers is the true one.
   into absolute ones; its score is the inlier count of the pairs whose rotation agrees within
   ``threshold_deg``; the best is refined by robust rotation averaging. Pairs outside the consensus
   are dropped before mapping (:func:`drop_pairs`).
-- :func:`fold_check`: after mapping, the share of each registered camera's verified pairs (by
-  inliers) whose two-view rotation agrees with the model; a camera that disagrees with the
-  majority of its pairs is reported as a suspected fold.
+- :func:`fold_check`: after mapping, a registered camera whose verified pairs (by inliers) agree
+  better on another orientation than on the model's is reported as a suspected fold.
 """
 
 from __future__ import annotations
@@ -298,32 +297,43 @@ def drop_pairs(database: Path, pairs: Sequence[tuple[int, int]]) -> None:
 
 
 def fold_check(rec: pycolmap.Reconstruction, verified: Verified, threshold_deg: float = THRESHOLD_DEG,
-               min_agreement: float = 0.5, seed: int = 0) -> dict:
-    """Cameras whose model pose disagrees with most of their verified pairs (weighted by inliers).
+               seed: int = 0) -> dict:
+    """Cameras whose verified pairs agree better on another orientation than on the model's.
 
     Uses every verified pair (``verified``, read before any pair filter) whose images are both
-    registered, the two-view rotations recomputed with the model's cameras. Returns
-    ``{"suspected": [names], "agreement": {name: share}, "pairs_checked": n, ...}``."""
+    registered, the two-view rotations recomputed with the model's cameras. Each pair implies an
+    orientation of each of its cameras (the other camera's model rotation composed with the pair's);
+    a camera's support for an orientation is the inlier mass of its pairs implying it (within
+    ``threshold_deg``). Suspected: the best orientation at least twice ``threshold_deg`` from the
+    model's (so that no pair supports both) has more support than the model's. The wrong pairs of a symmetric scene (45-180 deg off, each in
+    its own way) imply scattered orientations: they outvote a right camera only together, which
+    does not count. Returns ``{"suspected": [names], "agreement": {name: model's share},
+    "alternative": {name: best other orientation's share}, "pairs_checked": n, ...}``."""
     reg = {i: rec.images[i] for i in rec.reg_image_ids()}
     cams = {c: rec.cameras[c] for c in rec.cameras}
+    rot = {i: np.asarray(im.cam_from_world().rotation.matrix()) for i, im in reg.items()}
     edges = relative_rotations(verified, cameras=cams, seed=seed)
-    agree: dict[int, float] = {}
-    total: dict[int, float] = {}
+    implied: dict[int, list[tuple[list[np.ndarray], float]]] = {}  # image -> [(orientations, inliers)]
     checked = 0
     for e in edges:
-        if e.id0 not in reg or e.id1 not in reg:
+        options = [e.R] if e.R is not None else e.candidates
+        if e.id0 not in reg or e.id1 not in reg or not options:
             continue
-        R0 = np.asarray(reg[e.id0].cam_from_world().rotation.matrix())
-        R1 = np.asarray(reg[e.id1].cam_from_world().rotation.matrix())
-        r = e.residual(R0, R1)
-        if r is None:
-            continue
-        ok = r < threshold_deg
         checked += 1
-        for i in (e.id0, e.id1):
-            total[i] = total.get(i, 0.0) + e.inliers
-            agree[i] = agree.get(i, 0.0) + (e.inliers if ok else 0.0)
-    share = {reg[i].name: agree[i] / total[i] for i in total}
-    suspected = sorted(n for n, s in share.items() if s < min_agreement)
-    return {"suspected": suspected, "agreement": dict(sorted(share.items())), "pairs_checked": checked,
-            "threshold_deg": threshold_deg, "min_agreement": min_agreement}
+        # R1 = R R0 (cam1 <- cam0): what the pair says of each camera, given the other's model pose
+        implied.setdefault(e.id1, []).append(([R @ rot[e.id0] for R in options], float(e.inliers)))
+        implied.setdefault(e.id0, []).append(([R.T @ rot[e.id1] for R in options], float(e.inliers)))
+    agreement, alternative = {}, {}
+    for i, pairs in implied.items():
+        total = sum(w for _, w in pairs)
+
+        def support(R: np.ndarray) -> float:
+            return sum(w for opts, w in pairs if min(_angle(Q @ R.T) for Q in opts) < threshold_deg)
+
+        others = [Q for opts, _ in pairs for Q in opts if _angle(Q @ rot[i].T) >= 2 * threshold_deg]
+        agreement[reg[i].name] = support(rot[i]) / total
+        alternative[reg[i].name] = max(map(support, others), default=0.0) / total
+    suspected = sorted(n for n in agreement if alternative[n] > agreement[n])
+    return {"suspected": suspected, "agreement": dict(sorted(agreement.items())),
+            "alternative": dict(sorted(alternative.items())), "pairs_checked": checked,
+            "threshold_deg": threshold_deg}

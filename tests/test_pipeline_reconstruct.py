@@ -234,6 +234,7 @@ def test_pair_filter_unfolds_a_symmetric_object(symmetric, tmp_path):
                         pairs="exhaustive", pair_filter=pf) for pf in ("none", "rotations")}
     folded, fixed = runs["none"], runs["rotations"]
     assert folded["camera_errors"]["rotation_error_deg"]["max"] > 90.0  # the fold, without the filter
+    assert folded["fold_check"]["suspected"]  # ... is not silent
     assert fixed["num_reg_images"] >= 20
     assert fixed["camera_errors"]["rotation_error_deg"]["max"] < 3.0
     assert not fixed["fold_check"]["suspected"]

@@ -152,7 +152,7 @@ def test_generated_megadepth_gt_matches_the_renderer_geometry(generated_megadept
     ds = MegaDepthPairs(info["root"], npz, img_resize=224)
     data = collate_pairs([ds[0]])
     compute_supervision_coarse(data, CONF)
-    b, i, j = data["spv_b_ids"], data["spv_i_ids"], data["spv_j_ids"]
+    i, j = data["spv_i_ids"], data["spv_j_ids"]
     assert len(i) > 30
     # independent check with the project's geometry module (hloc frame, original pixels)
     s0, s1 = data["scale0"][0].numpy(), data["scale1"][0].numpy()
@@ -174,7 +174,7 @@ def test_real_megadepth_pair_gt_is_consistent_with_depth():
     data = collate_pairs([ds[0]])  # pair_infos[0] is the one pair whose images are present
     assert data["image0"].shape == (1, 1, 480, 480) and data["depth0"].shape[1:] == (1600, 1194)
     compute_supervision_coarse(data, CONF)
-    i, j = data["spv_i_ids"], data["spv_j_ids"]
+    i = data["spv_i_ids"]
     assert len(i) > 100
     # reprojection consistent with image 1's depth: the warped depth agrees with depth1 there
     s0 = data["scale0"][0]

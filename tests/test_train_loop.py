@@ -154,6 +154,15 @@ def test_recipe_base_layers_and_fine_tune_recipe(tmp_path):
         load_config(tmp_path / "a.yaml")
 
 
+@pytest.mark.parametrize("name", sorted(p.stem for p in (Path(sgformer_hloc.__file__).parent / "configs").glob("*.yaml")))
+def test_every_shipped_recipe_loads(name):
+    """A typo in a shipped recipe (an unknown key, a broken base) fails here, not an hour into a run."""
+    cfg = load_config(name)
+    assert cfg["output_dir"] == f"runs/{name}" and cfg["data"]["train"]
+    for source in cfg["data"]["train"]:
+        assert source["type"] in {"homography", "rendered", "teacher", "megadepth"}, source
+
+
 def test_loftr_baseline_trains_and_loads_as_loftr_matcher(image_dir, tmp_path):
     """kornia's LoFTR architecture under the same trainer (the Table 8 baseline): it learns one
     pair, and its checkpoint is a ``loftr:PATH`` matcher with the same weights."""

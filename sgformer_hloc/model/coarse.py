@@ -175,7 +175,6 @@ def mutual_matches(row_max: Tensor, row_arg: Tensor, col_arg: Tensor, threshold:
                    valid0: Tensor | None = None, valid1: Tensor | None = None
                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Mutual nearest neighbours above ``threshold`` (strict, as LoFTR) -> b_ids, i_ids, j_ids, conf."""
-    b = row_max.shape[0]
     mutual = torch.gather(col_arg, 1, row_arg) == torch.arange(row_arg.shape[1], device=row_arg.device)
     keep = mutual & (row_max > threshold)
     if valid0 is not None:
