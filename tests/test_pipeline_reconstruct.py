@@ -178,7 +178,8 @@ def _real(images, out, reference, matcher, **kw):
 def test_middlebury_temple(tmp_path, matcher):
     """Exhaustive pairs: SIFT's bar is 13/16 at 1.1 / 1.3 deg; SGFormer's matches between opposite
     sides of the symmetric temple folded the model (16/16 at a median 50 deg) until the rotation
-    pair filter; with it, measured 16/16 at 1.4 / 2.1 deg (README)."""
+    pair filter; with it and two-view tracks kept for dense matches, measured 14/16 at 1.67 / 2.87
+    deg, no suspected fold (README, 2026-12-20)."""
     kw = {"rotation_tta": True} if matcher == "sgformer" else {}
     s = _real(TEMPLE, tmp_path, TEMPLE / "templeSR_par.txt", matcher, pairs="exhaustive", **kw)
     assert s["num_reg_images"] >= 13 and s["num_points3D"] > 200
