@@ -64,13 +64,17 @@ class Edge:
     R: np.ndarray | None = None
     candidates: list[np.ndarray] = field(default_factory=list)
 
+    @property
+    def rotations(self) -> list[np.ndarray]:
+        """``[R]``, or a planar pair's candidates (empty if it has neither)."""
+        return [self.R] if self.R is not None else self.candidates
+
     def residual(self, R0: np.ndarray, R1: np.ndarray) -> float | None:
         """Angle (deg) between this pair's rotation and ``R1 R0^T`` (absolute world -> camera
         rotations); the smallest over the candidates of a planar pair; None if it has neither."""
-        options = [self.R] if self.R is not None else self.candidates
-        if not options:
+        if not self.rotations:
             return None
-        return min(_angle(R @ R0 @ R1.T) for R in options)
+        return min(_angle(R @ R0 @ R1.T) for R in self.rotations)
 
 
 @dataclass
@@ -305,9 +309,9 @@ def fold_check(rec: pycolmap.Reconstruction, verified: Verified, threshold_deg: 
     orientation of each of its cameras (the other camera's model rotation composed with the pair's);
     a camera's support for an orientation is the inlier mass of its pairs implying it (within
     ``threshold_deg``). Suspected: the best orientation at least twice ``threshold_deg`` from the
-    model's (so that no pair supports both) has more support than the model's. The wrong pairs of a symmetric scene (45-180 deg off, each in
-    its own way) imply scattered orientations: they outvote a right camera only together, which
-    does not count. Returns ``{"suspected": [names], "agreement": {name: model's share},
+    model's (so that no pair supports both) has more support than the model's. The wrong pairs of
+    a symmetric scene (45-180 deg off, each in its own way) imply scattered orientations: they
+    outvote a right camera only together, which does not count. Returns ``{"suspected": [names], "agreement": {name: model's share},
     "alternative": {name: best other orientation's share}, "pairs_checked": n, ...}``."""
     reg = {i: rec.images[i] for i in rec.reg_image_ids()}
     cams = {c: rec.cameras[c] for c in rec.cameras}
@@ -316,13 +320,12 @@ def fold_check(rec: pycolmap.Reconstruction, verified: Verified, threshold_deg: 
     implied: dict[int, list[tuple[list[np.ndarray], float]]] = {}  # image -> [(orientations, inliers)]
     checked = 0
     for e in edges:
-        options = [e.R] if e.R is not None else e.candidates
-        if e.id0 not in reg or e.id1 not in reg or not options:
+        if e.id0 not in reg or e.id1 not in reg or not e.rotations:
             continue
         checked += 1
         # R1 = R R0 (cam1 <- cam0): what the pair says of each camera, given the other's model pose
-        implied.setdefault(e.id1, []).append(([R @ rot[e.id0] for R in options], float(e.inliers)))
-        implied.setdefault(e.id0, []).append(([R.T @ rot[e.id1] for R in options], float(e.inliers)))
+        implied.setdefault(e.id1, []).append(([R @ rot[e.id0] for R in e.rotations], float(e.inliers)))
+        implied.setdefault(e.id0, []).append(([R.T @ rot[e.id1] for R in e.rotations], float(e.inliers)))
     agreement, alternative = {}, {}
     for i, pairs in implied.items():
         total = sum(w for _, w in pairs)

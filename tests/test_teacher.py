@@ -3,7 +3,6 @@ the sparse coarse / fine supervision, checked against the exact homography super
 
 from __future__ import annotations
 
-
 import cv2
 import numpy as np
 import pytest
