@@ -16,6 +16,8 @@ Columns: median s / pair, ratio to LoFTR, GFLOP per pair (``torch.utils.flop_cou
 convolutions and attention), GFLOP/s, its share of the fp32 matmul peak measured in the same run (2048^2
 ``torch.mm``), peak RSS (VmHWM of a fresh subprocess running the model twice: the high-water
 mark is per process) and matches. After the table, where the time goes in SGFormer's forward.
+Every model runs with torch's huge-page allocator on (``import sgformer_hloc`` turns it on before
+torch is imported); ``THP_MEM_ALLOC_ENABLE=0 python benchmarks/speed.py`` measures without it.
 
     python benchmarks/speed.py [--runs 3] [--threads 1,2] [--sizes 640x480,1024x768]
 
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -42,6 +45,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+import sgformer_hloc  # (before torch: huge pages for every model, see its __init__)
 import torch
 
 MODELS = ("loftr", "sgformer-outdoor", "sgformer-tiny", "sgformer-tiny:demo")
@@ -60,8 +65,6 @@ def build(name: str) -> tuple[torch.nn.Module, dict[str, torch.nn.Module]]:
                  "coarse matching": model.coarse_matching, "fine preprocess": model.fine_preprocess,
                  "fine transformer": model.loftr_fine, "fine matching": model.fine_matching}
         return model, parts
-    import sgformer_hloc
-
     preset, _, weights = name.split("-")[1].partition(":")
     model = (sgformer_hloc.build_model(weights=weights) if weights else
              sgformer_hloc.build_model(preset=preset))
@@ -253,7 +256,8 @@ def bench_size(names: list[str], width: int, height: int, threads: list[int], ru
         mm = matmul_peak(t)
         base = statistics.median(times["loftr"]) if "loftr" in times else None
         print(f"\n{width}x{height}, {t} thread{'s' if t > 1 else ''}, median of {runs} runs, torch "
-              f"{torch.__version__}; fp32 matmul peak {mm:.0f} GFLOP/s; real pair: {label}\n")
+              f"{torch.__version__}; fp32 matmul peak {mm:.0f} GFLOP/s; real pair: {label}; huge pages "
+              f"(THP_MEM_ALLOC_ENABLE) {'on' if os.environ.get('THP_MEM_ALLOC_ENABLE') == '1' else 'off'}\n")
         print("| model | weights, pair | params | s / pair | ratio to LoFTR | GFLOP / pair | GFLOP/s | "
               "share of matmul peak | peak RSS (MB) | matches |")
         print("|---|---|---|---|---|---|---|---|---|---|")

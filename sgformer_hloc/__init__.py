@@ -6,7 +6,16 @@ __version__ = "0.1.0"
 # zlib, Pillow and so matplotlib's PNG writer, OpenCV's PNG encoder) mixes the two and aborts in
 # free(). Loading them first binds them to their own zlib, so every module of this package is safe
 # whatever is imported next; a user who imports pycolmap before this package is warned.
+import os as _os  # noqa: E402
 import sys as _sys  # noqa: E402
+
+# torch's CPU allocator puts buffers of >= 2 MB on transparent huge pages when THP_MEM_ALLOC_ENABLE
+# is set before its first allocation (read once, at ``import torch``). The 1/2-resolution TSA stage
+# allocates ~1.3 GB of temporaries per block at 640x480 (outdoor): 4 kB pages cost ~300,000 page
+# faults per block, a third of its time. Only when torch is not imported yet (hloc imports it
+# first: export the variable there); 0 in the environment turns it off (README, Speed).
+if "torch" not in _sys.modules:
+    _os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 _PYCOLMAP_FIRST = "pycolmap" in _sys.modules and "PIL._imaging" not in _sys.modules
 import zlib as _zlib  # noqa: E402,F401

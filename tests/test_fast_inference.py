@@ -153,3 +153,34 @@ def test_attention_keeps_its_fast_kernel_when_another_library_turns_flash_off():
         torch.backends.cuda.enable_flash_sdp(before)
     assert torch.allclose(out, ref, atol=1e-6)
     assert not any("bmm" in op for op in ops), ops  # no math-path matmuls: the fused kernel ran
+
+
+def _fresh_process(code: str, env: dict[str, str] | None = None) -> str:
+    import os
+    import subprocess
+    import sys
+
+    full_env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"} | (env or {})
+    return subprocess.run([sys.executable, "-c", code], env=full_env, capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+FAULTS = ("import os, resource, torch\n"
+          "r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+          "x = torch.empty(16 << 20).fill_(1.0)  # 64 MB\n"
+          "print(os.environ.get('THP_MEM_ALLOC_ENABLE'), resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)")
+
+
+def test_importing_the_package_first_puts_large_tensors_on_huge_pages():
+    """``import sgformer_hloc`` before torch sets THP_MEM_ALLOC_ENABLE=1 (a user's value wins; too
+    late once torch is imported), and where the kernel allows madvised huge pages a 64 MB tensor
+    then costs a few dozen page faults instead of ~16,000."""
+    flag, faults = _fresh_process("import sgformer_hloc\n" + FAULTS).split()
+    assert flag == "1"
+    assert _fresh_process("import sgformer_hloc\n" + FAULTS, {"THP_MEM_ALLOC_ENABLE": "0"}).split()[0] == "0"
+    late, faults_4k = _fresh_process("import torch, sgformer_hloc\n" + FAULTS).split()
+    assert late == "None" and int(faults_4k) > 10000
+    mode = Path("/sys/kernel/mm/transparent_hugepage/enabled")
+    if not mode.is_file() or "[never]" in mode.read_text():
+        pytest.skip("transparent huge pages are off in this kernel")
+    assert int(faults) < 1000
