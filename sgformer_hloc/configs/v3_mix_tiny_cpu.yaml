@@ -2,8 +2,8 @@
 # One stage from demo.pt v2 that mixes, from its first step, what the two earlier v3 stages pulled
 # apart: v2's stage-2 data (strong-viewpoint homographies of the 13 phototourism photos: the
 # temple / maupertuis accuracy of v2) beside the teacher pairs (real multi-view geometry: the
-# MegaDepth gain of v3_real), with the Debian photos and the richer renders as in v3_real. Half
-# v3_real's learning rate (v3_real_ft kept v2's temple accuracy at 1e-4), 4,500 steps.
+# MegaDepth gain of v3_real), with the Debian photos and the richer renders as in v3_real. lr 1.5e-4
+# (v3_real 2e-4; v3_real_ft kept v2's temple accuracy at 1e-4), 4,000 steps.
 #     python -m sgformer_hloc.train.data.collect ... --out runs/photos_v3          # see v3_real_tiny_cpu
 #     python -m sgformer_hloc.train.data.teacher ... --out runs/teacher_labels     # see v3_real_tiny_cpu
 #
@@ -41,6 +41,6 @@ optim:
   lr: 1.5e-4
   warmup_steps: 100
 train:
-  max_steps: 4500
-  max_minutes: 110
+  max_steps: 4000
+  max_minutes: 100
   ckpt_every: 500

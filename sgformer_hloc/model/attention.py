@@ -22,7 +22,8 @@ def elu_feature_map(x: Tensor) -> Tensor:
 
 
 def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = None,
-                     kv_mask: Tensor | None = None, eps: float = 1e-6, inplace: bool = False) -> Tensor:
+                     kv_mask: Tensor | None = None, eps: float = 1e-6, inplace: bool = False,
+                     out: Tensor | None = None) -> Tensor:
     """Multi-head linear attention, Eq. (4): out_l = sum_s phi(q_l).phi(k_s) v_s / sum_s phi(q_l).phi(k_s).
 
     Args:
@@ -37,7 +38,8 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = No
     but no head permutes, which dominate on CPU at 1/2 resolution.
 
     ``inplace`` (inference): the feature map overwrites q and k, and the normalisation the
-    product: the same values without two (L, H*D)-sized temporaries.
+    product: the same values without two (L, H*D)-sized temporaries. ``out``: a (B, L, H*Dv)
+    view (e.g. half of a wider buffer) that receives the result.
     """
     b, length, h, d = q.shape
     dv = v.shape[-1]
@@ -60,7 +62,7 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = No
     kv = torch.bmm(kf.transpose(1, 2), vf / s if s > 1 else vf) * blocks  # (B, HD, HDv)
     k_sum = kf.sum(dim=1)[:, :, None] * (head_k[:, None] == torch.arange(h, device=q.device)).to(qf.dtype)
     z = torch.bmm(qf, k_sum).add_(eps)  # (B, L, H): phi(q_l) . sum_s phi(k_s), per head
-    out = torch.bmm(qf, kv).view(b, length, h, dv)
+    out = torch.bmm(qf, kv, out=out).view(b, length, h, dv)
     out = out.div_(z[..., None]) if inplace else out / z[..., None]
     return out * s if s > 1 else out
 

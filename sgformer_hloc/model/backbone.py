@@ -102,9 +102,15 @@ class StructureExtractor(FastInference, nn.Module):
 
     def forward(self, f: Tensor) -> Tensor:
         """(B, H, W, C) -> (B, H, W, struct_dim)."""
+        if self.inplace() and not self.bn.training:
+            # the 1x1 conv as a Linear on the channels-last tokens with the BatchNorm folded in:
+            # one GEMM pass instead of conv2d's slow 1x1 path, its bias fill and the BN pass
+            scale = self.bn.weight * (self.bn.running_var + self.bn.eps).rsqrt()
+            weight = self.pw.weight.flatten(1) * scale[:, None]
+            bias = (self.pw.bias - self.bn.running_mean) * scale + self.bn.bias
+            x = F.linear(nhwc(self.dw(nchw(f))), weight, bias)
+            return nhwc(self.out(nchw(act_(self.act, x))).sigmoid_())
         x = self.bn(self.pw(self.dw(nchw(f))))
-        if self.inplace():
-            return nhwc(self.out(act_(self.act, x)).sigmoid_())
         return nhwc(torch.sigmoid(self.out(self.act(x))))
 
 
@@ -165,13 +171,18 @@ class TSABlock(FastInference, nn.Module):
     def forward(self, f: Tensor, mask: Tensor | None = None) -> Tensor:
         b, h, w, c = f.shape
         q, k = self.query_key(f)
-        t_v = self.v_proj(f)
         m = None if mask is None else mask.flatten(1)
         split = lambda t: t.reshape(b, h * w, self.heads, c // self.heads)  # noqa: E731
-        fast = self.inplace()
-        t_vw = linear_attention(split(q), split(k), split(t_v), m, m, inplace=fast).reshape(b, h, w, c)
-        if fast:
-            return self.mlp(self.norm(torch.cat([t_v, t_vw], dim=-1))).add_(t_v)
+        if self.inplace():
+            # T_v and T_v^w written side by side into the buffer the 2C LayerNorm reads: no concat
+            both = f.new_empty(b, h, w, 2 * c)
+            torch.mm(f.reshape(-1, c), self.v_proj.weight.t(), out=both.view(-1, 2 * c)[:, :c])
+            t_v = both[..., :c]
+            linear_attention(split(q), split(k), split(t_v), m, m, inplace=True,
+                             out=both.view(b, h * w, 2 * c)[..., c:])
+            return self.mlp(self.norm(both)).add_(t_v)
+        t_v = self.v_proj(f)
+        t_vw = linear_attention(split(q), split(k), split(t_v), m, m).reshape(b, h, w, c)
         return t_v + self.mlp(self.norm(torch.cat([t_v, t_vw], dim=-1)))
 
 
