@@ -4,7 +4,6 @@ vector with the image-1 window, softmax and expectation (no fine transformer, as
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -14,16 +13,18 @@ def gather_windows(feat: Tensor, b_ids: Tensor, cells: Tensor, width: int, windo
     (stride * x, stride * y) of coarse cell index ``cells`` (row-major over ``width`` cells).
 
     Equivalent to LoFTR's F.unfold(kernel=window, stride, padding=window // 2) followed by
-    indexing, but only the M selected windows are built.
+    indexing, but only the M selected windows are built, and the zero padding is a mask on them
+    (no padded copy of the whole map).
     """
-    r = window // 2
-    padded = F.pad(feat, (r, r, r, r))
-    offs = torch.arange(window, device=feat.device)
-    ys = (cells // width) * stride  # top-left of the window in padded coordinates
+    h, w = feat.shape[-2:]
+    offs = torch.arange(window, device=feat.device) - window // 2
+    ys = (cells // width) * stride  # window centres
     xs = (cells % width) * stride
     yy = (ys[:, None] + offs[None]).repeat_interleave(window, dim=1)  # (M, w*w), row-major
     xx = (xs[:, None] + offs[None]).repeat(1, window)
-    return padded[b_ids[:, None], :, yy, xx]  # (M, w*w, C)
+    outside = (yy < 0) | (yy >= h) | (xx < 0) | (xx >= w)
+    out = feat[b_ids[:, None], :, yy.clamp(0, h - 1), xx.clamp(0, w - 1)]  # (M, w*w, C)
+    return out.masked_fill_(outside[..., None], 0.0)
 
 
 class FinePreprocess(nn.Module):
