@@ -3,7 +3,7 @@
 # apart: v2's stage-2 data (strong-viewpoint homographies of the 13 phototourism photos: the
 # temple / maupertuis accuracy of v2) beside the teacher pairs (real multi-view geometry: the
 # MegaDepth gain of v3_real), with the Debian photos and the richer renders as in v3_real. lr 1.5e-4
-# (v3_real 2e-4; v3_real_ft kept v2's temple accuracy at 1e-4), 4,000 steps.
+# (v3_real 2e-4; v3_real_ft kept v2's temple accuracy at 1e-4), 2,400 steps.
 #     python -m sgformer_hloc.train.data.collect ... --out runs/photos_v3          # see v3_real_tiny_cpu
 #     python -m sgformer_hloc.train.data.teacher ... --out runs/teacher_labels     # see v3_real_tiny_cpu
 #
@@ -36,11 +36,11 @@ data:
       num_boxes: 9
       num_clusters: 6
       night_fraction: 0.3
-      n_per_subset: 100
+      n_per_subset: 25    # per scene x overlap bin: 12 subsets, 300 pairs per epoch
 optim:
   lr: 1.5e-4
   warmup_steps: 100
 train:
-  max_steps: 4000
-  max_minutes: 100
+  max_steps: 2400
+  max_minutes: 95
   ckpt_every: 500

@@ -1,7 +1,8 @@
 # v3 campaign, second recipe (CPU, one thread, about 100 minutes, resumable: rerun the same command).
-# v3_photos_tiny_cpu's sources with the real multi-view share doubled: the teacher labels add the
+# v3_photos_tiny_cpu's sources with twice the teacher pairs per epoch: the teacher labels add the
 # Lund street sequence of OpenSfM's repository to phototourism, Sceaux castle and Monstree, and
-# teacher pairs are half of every epoch (v3_photos: a quarter); the photographs are v3_photos'
+# teacher pairs are 600 of every epoch's 2,300 (v3_photos: 300 of 1,580; the rendered entry's 100 is
+# per scene x overlap bin, 12 subsets); the photographs are v3_photos'
 # (MODEL_CARD.md lists every source and licence):
 #     python -m sgformer_hloc.train.data.collect --from /usr/share/backgrounds ... --out runs/photos_v3
 #     python -m sgformer_hloc.train.data.teacher --images ../shared/data/phototourism_samples \
