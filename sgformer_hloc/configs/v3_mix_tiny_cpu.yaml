@@ -1,4 +1,4 @@
-# v3 campaign, third recipe (CPU, one thread, about 100 minutes, resumable: rerun the same command).
+# v3 campaign, third recipe (CPU, one thread, 95 minutes at 2.4 s/step, resumable: rerun the same command).
 # One stage from demo.pt v2 that mixes, from its first step, what the two earlier v3 stages pulled
 # apart: v2's stage-2 data (strong-viewpoint homographies of the 13 phototourism photos: the
 # temple / maupertuis accuracy of v2) beside the teacher pairs (real multi-view geometry: the
