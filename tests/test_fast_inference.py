@@ -184,3 +184,20 @@ def test_importing_the_package_first_puts_large_tensors_on_huge_pages():
     if not mode.is_file() or "[never]" in mode.read_text():
         pytest.skip("transparent huge pages are off in this kernel")
     assert int(faults) < 1000
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_linear_attention_writes_its_result_into_out(dtype):
+    """``out`` (half of the TSA's 2C buffer) receives the normalised result, fp16/bf16 rescaling
+    included, and the rest of the buffer is untouched."""
+    from sgformer_hloc.model.attention import linear_attention
+
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 50, 4, 8, dtype=dtype) for _ in range(3))
+    ref = linear_attention(q.clone(), k.clone(), v.clone()).float()
+    buf = torch.zeros(2, 50, 64, dtype=dtype)
+    got = linear_attention(q.clone(), k.clone(), v.clone(), inplace=True, out=buf[..., 32:])
+    tol = 1e-5 if dtype == torch.float32 else 2e-2
+    assert torch.allclose(buf[..., 32:].view(2, 50, 4, 8).float(), ref, atol=tol)
+    assert torch.allclose(got.float(), ref, atol=tol)
+    assert not buf[..., :32].any()

@@ -62,9 +62,12 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, q_mask: Tensor | None = No
     kv = torch.bmm(kf.transpose(1, 2), vf / s if s > 1 else vf) * blocks  # (B, HD, HDv)
     k_sum = kf.sum(dim=1)[:, :, None] * (head_k[:, None] == torch.arange(h, device=q.device)).to(qf.dtype)
     z = torch.bmm(qf, k_sum).add_(eps)  # (B, L, H): phi(q_l) . sum_s phi(k_s), per head
-    out = torch.bmm(qf, kv, out=out).view(b, length, h, dv)
-    out = out.div_(z[..., None]) if inplace else out / z[..., None]
-    return out * s if s > 1 else out
+    res = torch.bmm(qf, kv, out=out).view(b, length, h, dv)
+    if inplace or out is not None:  # normalised (and fp16-rescaled) in place, so also in ``out``
+        res = res.div_(z[..., None])
+        return res.mul_(s) if s > 1 else res
+    res = res / z[..., None]
+    return res * s if s > 1 else res
 
 
 def softmax_attention(q: Tensor, k: Tensor, v: Tensor, kv_mask: Tensor | None = None) -> Tensor:
