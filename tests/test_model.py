@@ -227,6 +227,33 @@ def test_checkpoint_roundtrip_and_clear_errors(tmp_path):
         sg.build_model(weights=other)
 
 
+def test_soup_is_the_weighted_average_and_refuses_other_architectures(tmp_path):
+    from sgformer_hloc.train.soup import soup
+    a, b = save_checkpoint(tmp_path / "a.pt", tiny()), tmp_path / "b.pt"
+    torch.manual_seed(1)
+    second = sg.build_model(preset="tiny")
+    for m in second.modules():  # BatchNorm statistics differ too
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-1, 1)
+            m.num_batches_tracked.fill_(7)
+    save_checkpoint(b, second)
+    out = soup([a, b], tmp_path / "s.pt", alphas=[0.25, 0.75])
+    mixed = sg.build_model(weights=out).state_dict()
+    sa, sb = tiny().state_dict(), second.state_dict()
+    for k, v in mixed.items():
+        if v.is_floating_point():
+            torch.testing.assert_close(v, 0.25 * sa[k] + 0.75 * sb[k], rtol=0, atol=1e-6)
+        else:
+            assert torch.equal(v, sa[k])
+    assert [s["alpha"] for s in torch.load(out, weights_only=True)["soup"]] == [0.25, 0.75]
+    with pytest.raises(ValueError, match="summing to 1"):
+        soup([a, b], tmp_path / "x.pt", alphas=[0.5, 0.6])
+    other = save_checkpoint(tmp_path / "o.pt", tiny(tsa_rope=False))
+    with pytest.raises(CheckpointError, match="architecture"):
+        soup([a, other], tmp_path / "x.pt")
+    assert not (tmp_path / "x.pt").exists()
+
+
 def test_training_mode_gt_padding_contract():
     model = tiny()
     model.train()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import warnings
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -63,6 +64,38 @@ def load_checkpoint(path: str | Path) -> tuple[dict, dict, dict]:
     return payload["model"], payload["conf"], payload
 
 
+def average_checkpoints(paths: Sequence[str | Path], alphas: Sequence[float] | None = None) -> tuple[dict, dict]:
+    """Weighted average of checkpoints of one architecture (a model soup; WiSE-FT for two).
+
+    Args:
+        paths: checkpoints (names or paths) whose architecture keys agree.
+        alphas: one weight per checkpoint, summing to 1 (default: uniform).
+
+    Returns:
+        (state_dict, conf) of the average; integer buffers (BatchNorm's batch counters) are the
+        first checkpoint's, floating tensors are averaged in float64 and cast back.
+    """
+    if len(paths) < 2:
+        raise ValueError("Averaging needs at least two checkpoints")
+    alphas = [1.0 / len(paths)] * len(paths) if alphas is None else [float(a) for a in alphas]
+    if len(alphas) != len(paths) or abs(sum(alphas) - 1.0) > 1e-6 or min(alphas) < 0:
+        raise ValueError(f"Need one non-negative weight per checkpoint, summing to 1; got {alphas}")
+    loaded = [load_checkpoint(p)[:2] for p in paths]
+    state0, conf0 = loaded[0]
+    for path, (state, conf) in zip(paths[1:], loaded[1:]):
+        clash = {k: (conf0.get(k), conf.get(k)) for k in ARCH_KEYS if conf0.get(k) != conf.get(k)}
+        if clash or state.keys() != state0.keys():
+            raise CheckpointError(f"{path} does not share {paths[0]}'s architecture: {clash or 'other tensors'}")
+    average = {}
+    for key, ref in state0.items():
+        if ref.is_floating_point():
+            mix = sum(a * s[key].double() for a, (s, _) in zip(alphas, loaded))
+            average[key] = mix.to(ref.dtype)
+        else:
+            average[key] = ref.clone()
+    return average, dict(conf0)
+
+
 def build_model(preset: str | None = None, weights: str | Path | None = None, **overrides) -> SGFormer:
     """Build SGFormer in eval mode.
 
@@ -85,13 +118,17 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
     if clash:
         raise CheckpointError(f"{path}: architecture keys differ from the checkpoint: {clash}")
     try:
-        model = SGFormer(make_conf(conf.get("preset", "outdoor"),
-                                   **{**{k: v for k, v in conf.items()
-                                         if k in default_conf and k != "preset" and k not in RUNTIME_KEYS},
-                                      **overrides}))
-        model.load_state_dict(state, strict=True)
+        return model_from_state(state, conf, **overrides)
     except (RuntimeError, ValueError, KeyError) as err:
         raise CheckpointError(f"{path} does not fit the SGFormer architecture: {err}") from None
+
+
+def model_from_state(state: dict, conf: dict, **overrides) -> SGFormer:
+    """SGFormer in eval mode from a checkpoint's state dict and saved conf (runtime keys left at
+    their defaults unless given in ``overrides``)."""
+    kept = {k: v for k, v in conf.items() if k in default_conf and k != "preset" and k not in RUNTIME_KEYS}
+    model = SGFormer(make_conf(conf.get("preset", "outdoor"), **{**kept, **overrides}))
+    model.load_state_dict(state, strict=True)
     return model.eval()
 
 
@@ -120,4 +157,4 @@ def match_pair(model: SGFormer, image0: np.ndarray, image1: np.ndarray,
 
 
 __all__ = ["SGFormer", "PRESETS", "default_conf", "make_conf", "build_model", "match_pair",
-           "save_checkpoint", "load_checkpoint", "CheckpointError", "resolve_weights"]
+           "save_checkpoint", "load_checkpoint", "average_checkpoints", "model_from_state", "CheckpointError", "resolve_weights"]
