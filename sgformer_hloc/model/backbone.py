@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .attention import apply_rope, linear_attention, rope_tables, softmax_attention
-from .fine import gather_windows
+from .fine import gather_windows, window_coords, window_inside
 
 
 class FastInference:
@@ -295,11 +295,7 @@ class Refine(FastInference, nn.Sequential):
     def _inside(cells: Tensor, width: int, stride: int, size: int, h: int, w: int) -> Tensor:
         """(M, 1, size, size) float: 1 where the size x size patch centred on each cell's fine
         pixel lies inside the (h, w) map."""
-        offs = torch.arange(size, device=cells.device) - size // 2
-        ys = (cells // width * stride)[:, None] + offs
-        xs = (cells % width * stride)[:, None] + offs
-        inside = ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
-        return inside[:, None].float()
+        return window_inside(*window_coords(cells, width, size, stride), h, w)[:, None].float()
 
 
 class FPN(FastInference, nn.Module):

@@ -7,6 +7,18 @@ import torch
 from torch import Tensor, nn
 
 
+def window_coords(cells: Tensor, width: int, size: int, stride: int) -> tuple[Tensor, Tensor]:
+    """Rows and columns (M, size) each of the size x size patches centred at fine pixel
+    (stride * x, stride * y) of coarse cell index ``cells`` (row-major over ``width`` cells)."""
+    offs = torch.arange(size, device=cells.device) - size // 2
+    return (cells // width * stride)[:, None] + offs, (cells % width * stride)[:, None] + offs
+
+
+def window_inside(ys: Tensor, xs: Tensor, h: int, w: int) -> Tensor:
+    """(M, size, size) bool: which pixels of the patches of :func:`window_coords` lie in an (h, w) map."""
+    return ((ys >= 0) & (ys < h))[:, :, None] & ((xs >= 0) & (xs < w))[:, None, :]
+
+
 def gather_windows(feat: Tensor, b_ids: Tensor, cells: Tensor, width: int, window: int,
                    stride: int) -> Tensor:
     """Windows (M, window^2, C) of a fine map feat (B, C, Hf, Wf), centred at fine pixel
@@ -17,14 +29,11 @@ def gather_windows(feat: Tensor, b_ids: Tensor, cells: Tensor, width: int, windo
     (no padded copy of the whole map).
     """
     h, w = feat.shape[-2:]
-    offs = torch.arange(window, device=feat.device) - window // 2
-    ys = (cells // width) * stride  # window centres
-    xs = (cells % width) * stride
-    yy = (ys[:, None] + offs[None]).repeat_interleave(window, dim=1)  # (M, w*w), row-major
-    xx = (xs[:, None] + offs[None]).repeat(1, window)
-    outside = (yy < 0) | (yy >= h) | (xx < 0) | (xx >= w)
-    out = feat[b_ids[:, None], :, yy.clamp(0, h - 1), xx.clamp(0, w - 1)]  # (M, w*w, C)
-    return out.masked_fill_(outside[..., None], 0.0)
+    ys, xs = window_coords(cells, width, window, stride)
+    yy = ys.clamp(0, h - 1).repeat_interleave(window, dim=1)  # (M, w*w), row-major
+    xx = xs.clamp(0, w - 1).repeat(1, window)
+    out = feat[b_ids[:, None], :, yy, xx]  # (M, w*w, C)
+    return out.masked_fill_(~window_inside(ys, xs, h, w).view(len(cells), -1, 1), 0.0)
 
 
 class FinePreprocess(nn.Module):
