@@ -15,7 +15,9 @@ them alike. Rows:
 Columns: median s / pair, ratio to LoFTR, GFLOP per pair (``torch.utils.flop_counter``: matmuls,
 convolutions and attention), GFLOP/s, its share of the fp32 matmul peak measured in the same run (2048^2
 ``torch.mm``), peak RSS (VmHWM of a fresh subprocess running the model twice: the high-water
-mark is per process) and matches. After the table, where the time goes in SGFormer's forward.
+mark is per process) and matches. After the table, where the time goes in SGFormer's forward;
+with several sizes, a last table of each model's time against its time at the first size, in the
+same run, beside the growth of the pixels and of the coarse tokens squared.
 Every model runs with torch's huge-page allocator on (``import sgformer_hloc`` turns it on before
 torch is imported); ``THP_MEM_ALLOC_ENABLE=0 python benchmarks/speed.py`` measures without it.
 
@@ -222,8 +224,9 @@ def end_to_end(specs: list[str], runs: int, resize_max: int) -> None:
               f"| {spec} | {med:.2f} | - | {counts[spec]} |")
 
 
-def bench_size(names: list[str], width: int, height: int, threads: list[int], runs: int) -> None:
-    """All tables of one size: every thread count, then where the time goes (most threads)."""
+def bench_size(names: list[str], width: int, height: int, threads: list[int], runs: int) -> dict:
+    """All tables of one size: every thread count, then where the time goes (most threads).
+    Returns {threads: {model: (median s / pair, {part: median s})}} for the cross-size table."""
     built = {n: runner(n, width, height) for n in names}
     sinks = {n: {} for n in names}
     for n, (_, parts, _) in built.items():
@@ -240,6 +243,7 @@ def bench_size(names: list[str], width: int, height: int, threads: list[int], ru
                               "--threads", str(max(threads))], capture_output=True, text=True, check=True)
         peak[n] = json.loads(res.stdout.strip().splitlines()[-1])["peak_rss_mb"]
     label = real_pair()[0]
+    summary = {}
     for t in threads:
         torch.set_num_threads(t)
         times, parts_time, matches = defaultdict(list), {n: defaultdict(list) for n in names}, {}
@@ -270,6 +274,8 @@ def bench_size(names: list[str], width: int, height: int, threads: list[int], ru
             gf = flops[n] / 1e9 if flops[n] is not None else None
             cols = (f"{gf:.1f} | {gf / med:.1f} | {100 * gf / med / mm:.0f}%" if gf is not None else "- | - | -")
             print(f"| {n} | {what} | {params} | {med:.2f} | {ratio} | {cols} | {peak[n]:.0f} | {matches[n]} |")
+        summary[t] = {n: (statistics.median(times[n]),
+                          {part: statistics.median(v) for part, v in parts_time[n].items()}) for n in names}
         if t != max(threads):
             continue
         for n in names:
@@ -282,6 +288,29 @@ def bench_size(names: list[str], width: int, height: int, threads: list[int], ru
             for part, vals in parts_time[n].items():
                 sec = statistics.median(vals)
                 print(f"| {part} | {sec:.3f} | {100 * sec / med:.0f}% |")
+    return summary
+
+
+def across_sizes(results: dict[tuple[int, int], dict]) -> None:
+    """Each model's time at every size against its time at the first size, in this run, beside
+    the growth of the pixels (linear work) and of the coarse tokens squared (the exact softmax
+    attention of stages 3-4 and the dual softmax)."""
+    (w0, h0), first = next(iter(results.items()))
+    for t in first:
+        print(f"\nAcross sizes, {t} thread{'s' if t > 1 else ''} (this run): s / pair and its ratio to "
+              f"{w0}x{h0}\n")
+        print("| model | size | s / pair | ratio | pixels ratio | coarse tokens^2 ratio | "
+              "largest part at the largest size: s, ratio |")
+        print("|---|---|---|---|---|---|---|")
+        for n, (base, base_parts) in first[t].items():
+            last_parts = list(results.values())[-1][t][n][1]
+            top = max(last_parts, key=last_parts.get) if last_parts else None
+            for (w, h), res in results.items():
+                sec, parts = res[t][n]
+                px = w * h / (w0 * h0)
+                grow = (f"{top}: {parts[top]:.2f}, {parts[top] / base_parts[top]:.2f}x"
+                        if top and base_parts.get(top) else "-")
+                print(f"| {n} | {w}x{h} | {sec:.2f} | {sec / base:.2f}x | {px:.2f}x | {px * px:.2f}x | {grow} |")
 
 
 def main() -> None:
@@ -315,8 +344,9 @@ def main() -> None:
         from sgformer_hloc import baselines
 
         names = list(MODELS) + [p for p in PEERS if baselines.available(p)]
-    for w, h in sizes:
-        bench_size(names, w, h, threads, args.runs)
+    results = {(w, h): bench_size(names, w, h, threads, args.runs) for w, h in sizes}
+    if len(results) > 1:
+        across_sizes(results)
 
 
 if __name__ == "__main__":
