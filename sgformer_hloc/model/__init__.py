@@ -64,7 +64,8 @@ def load_checkpoint(path: str | Path) -> tuple[dict, dict, dict]:
     return payload["model"], payload["conf"], payload
 
 
-def average_checkpoints(paths: Sequence[str | Path], alphas: Sequence[float] | None = None) -> tuple[dict, dict]:
+def average_checkpoints(paths: Sequence[str | Path],
+                        alphas: Sequence[float] | None = None) -> tuple[dict, dict, list[float]]:
     """Weighted average of checkpoints of one architecture (a model soup; WiSE-FT for two).
 
     Args:
@@ -72,8 +73,9 @@ def average_checkpoints(paths: Sequence[str | Path], alphas: Sequence[float] | N
         alphas: one weight per checkpoint, summing to 1 (default: uniform).
 
     Returns:
-        (state_dict, conf) of the average; integer buffers (BatchNorm's batch counters) are the
-        first checkpoint's, floating tensors are averaged in float64 and cast back.
+        (state_dict, conf, alphas) of the average, alphas as used; integer buffers (BatchNorm's
+        batch counters) are the first checkpoint's, floating tensors are averaged in float64 and
+        cast back.
     """
     if len(paths) < 2:
         raise ValueError("Averaging needs at least two checkpoints")
@@ -93,7 +95,7 @@ def average_checkpoints(paths: Sequence[str | Path], alphas: Sequence[float] | N
             average[key] = mix.to(ref.dtype)
         else:
             average[key] = ref.clone()
-    return average, dict(conf0)
+    return average, dict(conf0), alphas
 
 
 def build_model(preset: str | None = None, weights: str | Path | None = None, **overrides) -> SGFormer:

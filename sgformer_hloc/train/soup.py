@@ -26,11 +26,10 @@ logger = logging.getLogger(__name__)
 
 def soup(paths: Sequence[str | Path], out: str | Path, alphas: Sequence[float] | None = None) -> Path:
     """Write the weighted average of ``paths`` to ``out`` (atomic); returns ``out``."""
-    state, conf = average_checkpoints(paths, alphas)
+    state, conf, alphas = average_checkpoints(paths, alphas)
     model = model_from_state(state, conf)
-    weights = alphas or [1.0 / len(paths)] * len(paths)
-    sources = [{"path": str(p), "sha256": file_sha256(resolve_weights(p)), "alpha": float(a)}
-               for p, a in zip(paths, weights)]
+    sources = [{"path": str(p), "sha256": file_sha256(resolve_weights(p)), "alpha": a}
+               for p, a in zip(paths, alphas)]
     path = save_checkpoint(out, model, soup=sources)
     logger.info("Wrote %s: %s", path, ", ".join(f"{s['alpha']:g} x {s['path']}" for s in sources))
     return path
