@@ -48,20 +48,18 @@ import numpy as np
 
 from sgformer_hloc import datasets, jobs, viz
 from sgformer_hloc import evaluation as E
-from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
 from sgformer_hloc.errors import DatasetError
 from sgformer_hloc.images import read_image, resize_to, resized_size
-from sgformer_hloc.progress import progress
+# the protocol lives in the library (shared with the posed job); its names stay reachable from here
+from sgformer_hloc.relpose import (AUC_THRESHOLDS, RANSAC_CONF, RANSAC_THRESH, aggregate,  # noqa: F401
+                                   evaluate_methods, evaluate_pair)
 
 logger = logging.getLogger("sgformer_hloc.pipelines.megadepth")
 
 JOB = "megadepth"
 RESIZE_MAX = 832
-RANSAC_THRESH = 0.5
-RANSAC_CONF = 0.99999
-AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 FIGURE_SIDE = 640
 # SGFormer paper, Table 6 (notes section 1.1): AUC in percent
 PAPER_ROWS = {
@@ -73,37 +71,6 @@ PAPER_ROWS = {
 # =============================================================================================
 # Evaluation
 # =============================================================================================
-def evaluate_pair(arrays: dict, pair: datasets.PairInfo, ransac_thresh: float = RANSAC_THRESH,
-                  ransac_conf: float = RANSAC_CONF) -> dict:
-    k0 = np.asarray(arrays["keypoints0"], np.float64) + geo.HLOC_TO_COLMAP
-    k1 = np.asarray(arrays["keypoints1"], np.float64) + geo.HLOC_TO_COLMAP
-    epi = M.epipolar_errors(k0, k1, pair.T_0to1, pair.K0, pair.K1) if len(k0) else np.zeros(0)
-    ret = M.estimate_pose(k0, k1, pair.K0, pair.K1, ransac_thresh, ransac_conf)
-    if ret is None:
-        t_err = R_err = float("inf")
-        inliers = 0
-    else:
-        t_err, R_err = M.relative_pose_error(pair.T_0to1, ret[0], ret[1])
-        inliers = int(ret[2].sum())
-    return {"R_err": R_err, "t_err": t_err, "pose_error": max(R_err, t_err), "num_matches": int(len(k0)),
-            "num_inliers": inliers, "precision": float(np.mean(epi < M.EPIPOLAR_THRESHOLD)) if len(epi) else 0.0,
-            "mre": float(np.mean(epi)) if len(epi) else float("nan"), "epi_errs": epi}
-
-
-def aggregate(per_pair: dict) -> dict:
-    errors = [r["pose_error"] for r in per_pair.values()]
-    auc = M.pose_auc(errors, AUC_THRESHOLDS)
-    mres = np.array([r["mre"] for r in per_pair.values() if r["num_matches"] > 0])
-    return {"auc": {f"{t:g}": 100.0 * auc[t] for t in AUC_THRESHOLDS},
-            "acc": M.epipolar_precision([r["epi_errs"] for r in per_pair.values()]),
-            "mre": float(mres.mean()) if len(mres) else float("nan"),
-            "var": float(mres.var()) if len(mres) else float("nan"),
-            "num_pairs": len(per_pair),
-            "pairs_without_matches": int(sum(r["num_matches"] == 0 for r in per_pair.values())),
-            "pose_failures": int(sum(not np.isfinite(e) for e in errors)),
-            "mean_matches": float(np.mean([r["num_matches"] for r in per_pair.values()])) if per_pair else 0.0}
-
-
 def table(results: dict, stats: dict, resize_max: int) -> str:
     headers = ["Method", "AUC@5°", "AUC@10°", "AUC@20°", "Acc", "MRE", "Var", "matches/pair", "pairs"]
     rows = []
@@ -182,29 +149,9 @@ def main(dataset: str | Path, outputs: str | Path, methods: str | Sequence[str] 
                 "evaluating %d with %d methods", stats["unique_pairs"], stats["pairs_with_images"],
                 stats["pairs_missing_images"], stats["pairs_without_calibration"], len(pairs), len(method_list))
     stats["evaluated_pairs"] = len(pairs)
-    by_key = {p.key: p for p in pairs}
     cache_dir = Path(cache_dir) if cache_dir else outputs / "cache"
-
-    def compute(matcher, key):
-        p = by_key[key]
-        out = matcher.match(read_image(p.path0), read_image(p.path1))
-        return {k: np.asarray(out[k], np.float32) for k in ("keypoints0", "keypoints1", "scores")}, {}
-
-    runs, results, infos, evaluations = [], {}, [], {}
-    for method in method_list:
-        settings = {"resize_max": resize_max, "match_threshold": E.method_threshold(method, match_threshold),
-                    "dataset": str(dataset)}
-        run = E.run_method(method, [p.key for p in pairs], JOB, settings, cache_dir, compute,
-                           {"resize_max": resize_max, "match_threshold": match_threshold, "device": device})
-        runs.append(run)
-        ev = {key: evaluate_pair(arrays, by_key[key], ransac_thresh)
-              for key, (arrays, _) in progress(run.records.items(), desc=f"pose {method.label}", unit="pair", total=len(run.records))}
-        evaluations[method.label] = ev
-        res = aggregate(ev)
-        res["per_pair"] = {f"{k[0]} {k[1]}": {kk: v for kk, v in r.items() if kk != "epi_errs"} for k, r in ev.items()}
-        results[method.label] = res
-        infos.append(E.method_summary(run, resize_max=resize_max))
-
+    runs, evaluations, results, infos = evaluate_methods(method_list, pairs, JOB, str(dataset), cache_dir, resize_max,
+                                                         match_threshold, ransac_thresh, device)
     outputs.mkdir(parents=True, exist_ok=True)
     md = table(results, stats, resize_max)
     hio.write_text_atomic(outputs / "results.md", md + "\n")

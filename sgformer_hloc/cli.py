@@ -21,6 +21,8 @@ JOBS = {
     "dense": ("sgformer_hloc.dense", "hloc dense matching of a pairs file (torchrun: sharded)"),
     "hpatches": ("sgformer_hloc.pipelines.hpatches", "HPatches MMA"),
     "megadepth": ("sgformer_hloc.pipelines.megadepth", "MegaDepth-1500 relative pose"),
+    "posed": ("sgformer_hloc.pipelines.posed", "relative pose on real posed scenes, with bootstrap intervals"),
+    "build_posed": ("sgformer_hloc.pipelines.build_posed", "a posed scene from an SfM model of a photo folder"),
     "divergence": ("sgformer_hloc.pipelines.divergence", "attention-divergence indicators"),
     "aachen": ("sgformer_hloc.pipelines.aachen", "Aachen-Day-Night reference model + localization"),
     "localize": ("sgformer_hloc.pipelines.localize", "localize queries against a COLMAP model"),

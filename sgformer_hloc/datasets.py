@@ -11,6 +11,12 @@ divergence): HPatches sequence folders and MegaDepth-1500 scene_info files. Erro
   (pickled dicts or npz archives with ``image_paths``, ``intrinsics``, ``poses`` world-to-camera,
   ``pair_infos``) and the list ``megadepth_test_1500.txt`` (:func:`find_scene_info`,
   :func:`load_scene_info`, :func:`read_megadepth_pairs` -> :class:`PairInfo`).
+- **Posed scenes** (the real relative-pose validation sets): one folder per scene with ``images/``,
+  ``cameras.txt`` (``name fx fy cx cy r11 .. r33 t1 t2 t3``: pinhole intrinsics in pixels of the
+  stored image, OpenCV / hloc pixel convention with the top-left pixel centre at (0, 0), and the
+  world-to-camera pose ``x_cam = R x_world + t``) and ``pairs.txt`` (``nameA nameB`` a line)
+  (:func:`find_posed_scenes`, :func:`read_posed_cameras`, :func:`read_posed_pairs` ->
+  :class:`PairInfo`; :func:`write_posed_scene` writes the format).
 
 Moved here from ``pipelines/hpatches.py`` and ``pipelines/megadepth.py``.
 """
@@ -26,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import geometry as geo
+from . import io as hio
 from .errors import DatasetError
 
 logger = logging.getLogger(__name__)
@@ -106,6 +113,8 @@ class PairInfo:
     overlap: float
     depth0: Path | None = None  # depth h5 files when present (used by the divergence job)
     depth1: Path | None = None
+    # added to hloc keypoints to reach the pixel frame of K: COLMAP's (MegaDepth), 0 for OpenCV's (posed)
+    keypoint_offset: float = geo.HLOC_TO_COLMAP
 
     @property
     def has_images(self) -> bool:
@@ -226,3 +235,109 @@ def read_megadepth_pairs(dataset: str | Path, scene_info: str | Path | None = No
              "pairs_missing_images": sum(not p.has_images for p in pairs),
              "pairs_without_calibration": incomplete, "scenes": sorted({p.scene for p in pairs})}
     return pairs, stats
+
+
+# =============================================================================================
+# Posed scenes
+# =============================================================================================
+POSED_CAMERAS, POSED_PAIRS, POSED_IMAGES = "cameras.txt", "pairs.txt", "images"
+POSED_HEADER = ("# name fx fy cx cy r11 r12 r13 r21 r22 r23 r31 r32 r33 t1 t2 t3 (world-to-camera "
+                "x_cam = R x_world + t, OpenCV axes, pixels of images/<name>, top-left pixel centre at 0,0)")
+
+
+def is_posed_scene(folder: Path) -> bool:
+    """Whether ``folder`` is one posed scene (``cameras.txt``, ``pairs.txt`` and ``images/``)."""
+    folder = Path(folder)
+    return all((folder / f).exists() for f in (POSED_CAMERAS, POSED_PAIRS, POSED_IMAGES))
+
+
+def find_posed_scenes(root: str | Path) -> list[Path]:
+    """``root`` itself when it is a posed scene, else its sub-folders that are (sorted)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(f"Posed scene folder not found: {root}")
+    if is_posed_scene(root):
+        return [root]
+    scenes = sorted(d for d in root.iterdir() if d.is_dir() and is_posed_scene(d))
+    if not scenes:
+        raise DatasetError(f"{root}: neither a posed scene nor a folder of them (each needs {POSED_IMAGES}/, "
+                           f"{POSED_CAMERAS} and {POSED_PAIRS})")
+    return scenes
+
+
+def read_posed_cameras(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``cameras.txt`` -> ``{name: (K 3x3, T_w2c 4x4)}``; bad lines raise naming the line."""
+    path = Path(path)
+    cams, bad = {}, []
+    for lineno, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.rsplit(maxsplit=16)  # the name may hold spaces; the 16 numbers may not
+        try:
+            if len(parts) != 17:
+                raise ValueError(f"{len(parts)} fields")
+            v = np.array([float(x) for x in parts[1:]])
+            if not np.all(np.isfinite(v)) or v[0] <= 0 or v[1] <= 0:
+                raise ValueError("non-finite values or a focal length <= 0")
+            R = v[4:13].reshape(3, 3)
+            if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
+                raise ValueError("r11..r33 is not a rotation")
+        except ValueError as err:
+            bad.append(f"  {path}:{lineno}: {err}")
+            continue
+        cams[parts[0]] = (geo.intrinsics_matrix(*v[:4]), geo.pose_matrix(R, v[13:16]))
+    if bad:
+        raise DatasetError("Bad camera lines (expected 'name fx fy cx cy r11 .. r33 t1 t2 t3'):\n"
+                           + "\n".join(bad[:20]))
+    if not cams:
+        raise DatasetError(f"No cameras in {path}")
+    return cams
+
+
+def read_posed_pairs(root: str | Path) -> tuple[list[PairInfo], dict]:
+    """Every pair of every posed scene under ``root`` (:func:`find_posed_scenes`).
+
+    Keys are ``scene/images/name`` relative to ``root``'s scenes' parent, so pooled scenes never
+    collide; a pair naming an image without a camera raises, a missing image file leaves
+    ``path0`` / ``path1`` None. Returns ``(pairs, stats)`` with per-scene pair counts.
+    """
+    scenes = find_posed_scenes(root)
+    pairs, per_scene = [], {}
+    for folder in scenes:
+        cams = read_posed_cameras(folder / POSED_CAMERAS)
+        listed = hio.unique_pairs(hio.parse_pairs(folder / POSED_PAIRS))
+        unknown = sorted({n for p in listed for n in p if n not in cams})
+        if unknown:
+            raise DatasetError(f"{folder / POSED_PAIRS} names images without a line in {POSED_CAMERAS}: "
+                               f"{', '.join(unknown[:10])}")
+        for a, b in listed:
+            (K0, T0), (K1, T1) = cams[a], cams[b]
+            p0, p1 = folder / POSED_IMAGES / a, folder / POSED_IMAGES / b
+            key = (f"{folder.name}/{POSED_IMAGES}/{a}", f"{folder.name}/{POSED_IMAGES}/{b}")
+            pairs.append(PairInfo(folder.name, key, p0 if p0.is_file() else None, p1 if p1.is_file() else None,
+                                  K0, K1, geo.relative_pose(T0, T1), float("nan"), keypoint_offset=0.0))
+        per_scene[folder.name] = len(listed)
+    if len(set(per_scene)) < len(scenes):
+        raise DatasetError(f"{root}: two posed scenes share a folder name")
+    stats = {"scenes": per_scene, "unique_pairs": len(pairs), "pairs_with_images": sum(p.has_images for p in pairs),
+             "pairs_missing_images": sum(not p.has_images for p in pairs), "roots": [str(s) for s in scenes]}
+    return pairs, stats
+
+
+def write_posed_scene(folder: str | Path, cameras: dict[str, tuple[np.ndarray, np.ndarray]],
+                      pairs: list[tuple[str, str]], source: str | None = None) -> Path:
+    """Write ``cameras.txt`` and ``pairs.txt`` (and ``SOURCE.txt`` when given) of a posed scene
+    whose images are (or will be) in ``folder/images``; ``cameras`` as :func:`read_posed_cameras`
+    returns them. Atomic per file."""
+    folder = Path(folder)
+    (folder / POSED_IMAGES).mkdir(parents=True, exist_ok=True)
+    lines = [POSED_HEADER]
+    for name, (K, T) in cameras.items():
+        vals = [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *np.asarray(T)[:3, :3].ravel(), *np.asarray(T)[:3, 3]]
+        lines.append(" ".join([name] + [f"{v:.10g}" for v in vals]))
+    hio.write_text_atomic(folder / POSED_CAMERAS, "\n".join(lines) + "\n")
+    hio.write_pairs(folder / POSED_PAIRS, pairs)
+    if source is not None:
+        hio.write_text_atomic(folder / "SOURCE.txt", source.rstrip() + "\n")
+    return folder

@@ -239,6 +239,71 @@ def pose_auc(errors: Iterable[float], thresholds: Sequence[float] = POSE_AUC_THR
     return aucs
 
 
+def _bootstrap_indices(n: int, strata: Sequence | None, replicates: int, seed: int) -> np.ndarray:
+    """(replicates, n) indices of pairs drawn with replacement, within each stratum when given."""
+    rng = np.random.default_rng(seed)
+    if strata is None:
+        return rng.integers(0, n, size=(replicates, n))
+    strata = np.asarray(strata)
+    if len(strata) != n:
+        raise ValueError(f"{len(strata)} strata labels for {n} pairs")
+    groups = [np.flatnonzero(strata == s) for s in dict.fromkeys(strata.tolist())]
+    return np.concatenate([g[rng.integers(0, len(g), size=(replicates, len(g)))] for g in groups], axis=1)
+
+
+def bootstrap_pose_auc(errors: Sequence[float], thresholds: Sequence[float] = POSE_AUC_THRESHOLDS,
+                       replicates: int = 2000, level: float = 0.95, seed: int = 0,
+                       strata: Sequence | None = None) -> dict[float, tuple[float, float]]:
+    r"""Percentile bootstrap interval of :func:`pose_auc`: pairs resampled with replacement.
+
+    Args:
+        errors: (N,) per-pair pose errors in degrees (``inf`` for failures).
+        thresholds: AUC thresholds in degrees.
+        replicates: bootstrap replicates.
+        level: coverage of the interval (0.95: the 2.5 and 97.5 percentiles).
+        seed: seed of the resampling (the same seed gives the same interval).
+        strata: (N,) labels (e.g. scene names); pairs are resampled within each label, so a pooled
+            set keeps its scene composition.
+
+    Returns:
+        ``{threshold: (low, high)}`` in [0, 1].
+    """
+    errors = np.asarray(errors, np.float64)
+    if errors.size == 0:
+        return {float(t): (float("nan"), float("nan")) for t in thresholds}
+    idx = _bootstrap_indices(len(errors), strata, replicates, seed)
+    samples = np.array([[pose_auc(errors[i], thresholds)[float(t)] for t in thresholds] for i in idx])
+    q = [(1 - level) / 2 * 100, (1 + level) / 2 * 100]
+    return {float(t): tuple(float(v) for v in np.percentile(samples[:, k], q)) for k, t in enumerate(thresholds)}
+
+
+def paired_auc_difference(errors_a: Sequence[float], errors_b: Sequence[float], threshold: float = 10.0,
+                          replicates: int = 2000, level: float = 0.95, seed: int = 0,
+                          strata: Sequence | None = None) -> tuple[float, float, float]:
+    r"""AUC@threshold of method A minus that of method B on the same pairs, with a paired
+    percentile bootstrap interval (both methods see the same resampled pairs in each replicate).
+
+    Args:
+        errors_a, errors_b: (N,) pose errors of the two methods, pair by pair in the same order.
+        threshold, replicates, level, seed, strata: as :func:`bootstrap_pose_auc`.
+
+    Returns:
+        ``(difference, low, high)`` in AUC units ([-1, 1]); an interval above 0 says A is better
+        beyond resampling noise of the pairs.
+    """
+    a, b = np.asarray(errors_a, np.float64), np.asarray(errors_b, np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired errors need the same pairs: {a.shape} vs {b.shape}")
+    if a.size == 0:
+        return float("nan"), float("nan"), float("nan")
+    t = float(threshold)
+    diff = pose_auc(a, (t,))[t] - pose_auc(b, (t,))[t]
+    idx = _bootstrap_indices(len(a), strata, replicates, seed)
+    samples = np.array([pose_auc(a[i], (t,))[t] - pose_auc(b[i], (t,))[t] for i in idx])
+    lo, hi = np.percentile(samples, [(1 - level) / 2 * 100, (1 + level) / 2 * 100])
+    return float(diff), float(lo), float(hi)
+
+
 # =============================================================================================
 # Epipolar geometry
 # =============================================================================================

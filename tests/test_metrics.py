@@ -162,3 +162,32 @@ def test_geometry_helpers():
     T01 = geo.relative_pose(T0, T1)
     np.testing.assert_allclose(geo.compose_poses(T01, T0), T1, atol=1e-12)
     np.testing.assert_allclose(geo.invert_pose(T01) @ T01, np.eye(4), atol=1e-12)
+
+
+def test_bootstrap_interval_of_a_known_answer():
+    """Errors of 0 (a perfect pose) or inf (a failure) make AUC the success rate p; resampling n pairs
+    makes it Binomial(n, p) / n, whose 95 % interval is p +- 1.96 sqrt(p (1 - p) / n)."""
+    n, p = 400, 0.5
+    errors = np.r_[np.zeros(int(n * p)), np.full(n - int(n * p), np.inf)]
+    ci = M.bootstrap_pose_auc(errors, (10.0,), replicates=2000, seed=0)[10.0]
+    half = 1.96 * np.sqrt(p * (1 - p) / n)
+    assert ci[0] == pytest.approx(p - half, abs=0.01) and ci[1] == pytest.approx(p + half, abs=0.01)
+    assert M.bootstrap_pose_auc(errors, (10.0,), replicates=2000, seed=0)[10.0] == ci  # seeded
+    # every pair equal: no spread; within-scene resampling keeps each scene's own rate
+    flat = M.pose_auc(np.full(50, 2.0), (10.0,))[10.0]
+    assert M.bootstrap_pose_auc(np.full(50, 2.0), (10.0,), replicates=200)[10.0] == pytest.approx((flat, flat))
+    strata = ["a"] * 200 + ["b"] * 200
+    assert M.bootstrap_pose_auc(errors, (10.0,), replicates=500, strata=strata)[10.0] == (0.5, 0.5)
+
+
+def test_paired_difference_known_answers():
+    good, bad = np.zeros(100), np.full(100, np.inf)
+    assert M.paired_auc_difference(good, bad, 10.0, replicates=300) == (1.0, 1.0, 1.0)
+    same = np.random.default_rng(0).uniform(0, 30, 100)
+    assert M.paired_auc_difference(same, same, 10.0, replicates=300) == (0.0, 0.0, 0.0)
+    # the paired interval is narrower than the gap between two unpaired intervals would suggest:
+    # B = A + 1 degree on every pair is worse on every resample
+    d, lo, hi = M.paired_auc_difference(same, same + 1.0, 10.0, replicates=300)
+    assert d > 0 and lo > 0 and hi >= d
+    with pytest.raises(ValueError, match="same pairs"):
+        M.paired_auc_difference(good, bad[:10])
