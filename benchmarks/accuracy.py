@@ -8,16 +8,21 @@ on the same pairs.
    - ``skimage``: scikit-image's bundled photographs (`pip install scikit-image`, BSD; 191-1000 px,
      so the 640x480 views are blurry up-samplings, up to 6.7x -- a harder, less HPatches-like set).
    MMA@1/3/5, homography accuracy, match counts, through `pipelines/hpatches.py`.
-2. Real pose sets from ../shared/data when present: the MegaDepth sample pair (pose error, through
+2. The real validation set (``--validation``, default ../shared/data/posed and runs/validation, the
+   scenes that ``python -m pipelines.build_posed`` makes): every posed scene and the pooled pairs,
+   pose AUC@5/10/20 with 95 % bootstrap intervals and the paired AUC@10 difference of every method
+   against the first, through ``pipelines/posed.py`` (longest side 640). Never trained on.
+3. Real pose sets from ../shared/data when present: the MegaDepth sample pair (pose error, through
    `pipelines/megadepth.py`), adjacent views of Middlebury's templeSparseRing and every pair of
    maupertuis' four drone photos against its COLMAP reference model (pose AUC with the metrics
    module's LoFTR protocol). Never trained on.
-3. Columns: the shipped SGFormer weights, OpenCV SIFT, the shipped LoFTR baseline, and the
+4. Columns: the shipped SGFormer weights, OpenCV SIFT, the shipped LoFTR baseline, and the
    pretrained sparse baselines (`disk_lg`, `aliked_lg`, `xfeat`) when their wheels are installed.
 
 The match thresholds are fixed in the confs before evaluating (0.2 for both networks, the default).
 
     python benchmarks/accuracy.py --outputs outputs/accuracy [--methods sgformer,sift,loftr:PATH]
+    python benchmarks/accuracy.py --outputs outputs/validation --sets none --pose-sets none   # the validation set only
 """
 
 from __future__ import annotations
@@ -33,12 +38,13 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # `pipelines` from the checkout
 
-from pipelines import hpatches, megadepth  # noqa: E402
+from pipelines import hpatches, megadepth, posed  # noqa: E402
 from sgformer_hloc import baselines, matchers, metrics, synthetic  # noqa: E402
 from sgformer_hloc.images import read_image  # noqa: E402
 
 logger = logging.getLogger("benchmarks.accuracy")
 SHARED = REPO.parent / "shared" / "data"
+VALIDATION = (SHARED / "posed", REPO / "runs" / "validation")
 LOFTR_BASELINE = REPO / "sgformer_hloc" / "weights" / "loftr_tiny.pt"
 DEFAULT_METHODS = (["sgformer", "sift"] + ([f"loftr:{LOFTR_BASELINE.relative_to(REPO)}"] if LOFTR_BASELINE.is_file() else [])
                    + [b for b in ("disk_lg", "aliked_lg", "xfeat") if baselines.available(b)])
@@ -142,6 +148,11 @@ def main() -> None:
                         help="held-out texture sets, or 'none' for the real pose sets only (default: %(default)s)")
     parser.add_argument("--sequences", type=int, default=6, help="held-out i_ and v_ sequences each (default: 6)")
     parser.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
+    parser.add_argument("--validation", type=Path, nargs="*", default=[v for v in VALIDATION if v.is_dir()],
+                        help="posed scenes or folders of them, pooled (default: ../shared/data/posed and "
+                             "runs/validation where present; the flag with no folder skips it)")
+    parser.add_argument("--pose-sets", choices=("all", "none"), default="all",
+                        help="the MegaDepth sample pair, the temple and maupertuis (default: all)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     specs = args.methods.split(",")
@@ -159,6 +170,12 @@ def main() -> None:
         print(f"\n## Held-out HPatches-format pairs, {name}: {source}, {args.size[0]}x{args.size[1]}\n")
         print(res["table"])
 
+    if args.validation:
+        res = posed.main(args.validation, args.outputs / "validation", specs)
+        print("\n## Real validation set (posed scenes)\n")
+        print(res["table"])
+    if args.pose_sets == "none":
+        return
     mega = SHARED / "megadepth_sample"
     if (mega / "sample.npz").is_file():
         res = megadepth.main(mega, args.outputs / "megadepth_sample", specs, scene_info=mega / "sample.npz")

@@ -77,26 +77,6 @@ def acceptance(summary: dict, min_registered: float = MIN_REGISTERED,
     return why
 
 
-def covisibility(rec: pycolmap.Reconstruction) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
-    """Registered image ids (sorted), and per pair (i, j) of them: overlap (min of both directions),
-    number of common 3D points and median triangulation angle (degrees) of those points."""
-    ids = sorted(rec.reg_image_ids())
-    seen = {i: {p.point3D_id for p in rec.images[i].points2D if p.has_point3D()} for i in ids}
-    centres = {i: np.asarray(rec.images[i].projection_center()) for i in ids}
-    n = len(ids)
-    overlap, common, angle = np.zeros((n, n)), np.zeros((n, n), int), np.zeros((n, n))
-    for a in range(n):
-        for b in range(a + 1, n):
-            shared = seen[ids[a]] & seen[ids[b]]
-            if not shared:
-                continue
-            overlap[a, b] = len(shared) / max(1, max(len(seen[ids[a]]), len(seen[ids[b]])))
-            common[a, b] = len(shared)
-            xyz = np.array([rec.points3D[p].xyz for p in shared])
-            angle[a, b] = np.median([geo.angle_between(x - centres[ids[a]], x - centres[ids[b]]) for x in xyz])
-    return ids, overlap, common, angle
-
-
 def select_pairs(overlap: np.ndarray, common: np.ndarray, angle: np.ndarray, num_pairs: int = NUM_PAIRS,
                  overlap_range: Sequence[float] = OVERLAP, min_common: int = MIN_COMMON, min_angle: float = MIN_ANGLE,
                  seed: int = 0) -> tuple[list[tuple[int, int]], int]:
@@ -161,7 +141,7 @@ def main(sfm: str | Path, images: str | Path, out: str | Path, source: str = "",
         raise DatasetError(f"{sfm}: the model is not accepted as pose ground truth: " + "; ".join(refused))
     with tempfile.TemporaryDirectory(prefix="undistort-", dir=out.parent if out.parent.exists() else None) as tmp:
         rec = undistort(sfm, images, Path(tmp))
-        ids, ov, common, angle = covisibility(rec)
+        ids, ov, common, angle = colmap.covisibility(rec)
         chosen, num_candidates = select_pairs(ov, common, angle, num_pairs, overlap, min_common, min_angle, seed)
         if len(chosen) < min_pairs:
             raise DatasetError(f"{sfm}: only {num_candidates} pair(s) have overlap {overlap[0]:g}-{overlap[1]:g}, "

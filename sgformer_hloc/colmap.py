@@ -462,3 +462,37 @@ __all__ = ["open_database", "create_empty_db", "create_db_from_model", "import_i
            "verify_with_poses", "auto_camera_mode", "verified_two_view_geometries", "epipolar_errors", "fix_undefined_two_view_geometries",
            "triangulate", "triangulation_from_reference", "query_2d3d", "localize",
            "write_poses", "CALIBRATED"]
+
+
+def track_points(rec: pycolmap.Reconstruction, min_track: int = 2, max_error: float = float("inf")
+                 ) -> dict[int, set[int]]:
+    """{registered image id: ids of the 3D points it observes} over the points with a track of at
+    least ``min_track`` images and a mean reprojection error of at most ``max_error`` px."""
+    good = {pid for pid, p in rec.points3D.items() if p.track.length() >= min_track and p.error <= max_error}
+    return {i: {p.point3D_id for p in rec.images[i].points2D if p.has_point3D() and p.point3D_id in good}
+            for i in sorted(rec.reg_image_ids())}
+
+
+def covisibility(rec: pycolmap.Reconstruction, min_track: int = 2, max_error: float = float("inf")
+                 ) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
+    """Registered image ids (sorted) and, for each pair (a < b) of them, the overlap
+    ``min(|P_a & P_b| / |P_a|, |P_a & P_b| / |P_b|)`` of the 3D point sets P they observe (D2-Net /
+    MegaDepth's score, the smaller direction), the number of common points and the median
+    triangulation angle (degrees) of those points; points as :func:`track_points` keeps them."""
+    seen = track_points(rec, min_track, max_error)
+    ids = list(seen)
+    centres = {i: np.asarray(rec.images[i].projection_center()) for i in ids}
+    n = len(ids)
+    overlap, common, angle = np.zeros((n, n)), np.zeros((n, n), int), np.zeros((n, n))
+    for a in range(n):
+        for b in range(a + 1, n):
+            shared = seen[ids[a]] & seen[ids[b]]
+            if not shared:
+                continue
+            overlap[a, b] = len(shared) / max(len(seen[ids[a]]), len(seen[ids[b]]))
+            common[a, b] = len(shared)
+            xyz = np.array([rec.points3D[p].xyz for p in shared])
+            r0, r1 = xyz - centres[ids[a]], xyz - centres[ids[b]]
+            cos = np.sum(r0 * r1, 1) / (np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1))
+            angle[a, b] = np.degrees(np.median(np.arccos(np.clip(cos, -1, 1))))
+    return ids, overlap, common, angle

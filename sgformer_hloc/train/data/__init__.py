@@ -8,6 +8,9 @@ Recipe entries of ``data.train`` (each becomes one or more sampling subsets):
   min_overlap: 0.0, max_overlap: 1.0, exclude_scenes: ["0148"]}`` -- one subset per scene_info;
 - ``{type: teacher, labels: DIR, img_resize: 320, df: 8, swap: 0.5}`` -- real pairs labelled by a
   pretrained teacher (:mod:`.teacher`; ``python -m sgformer_hloc.train.data.teacher``);
+- ``{type: multiview, labels: DIR, img_resize: 320}`` -- real pairs whose correspondences are the
+  shared 3D points of a many-view model (:mod:`.multiview`; ``python -m
+  sgformer_hloc.train.data.multiview``), read like teacher labels under the name ``multiview``;
 - ``{type: rendered, dir: DIR (default <output_dir>/rendered), textures: DIR, num_scenes: 2, num_images: 24, image_size: [320, 240],
   img_resize: 320, seed: 0, ...}`` -- town-square worlds of :mod:`sgformer_hloc.synthetic` textured
   with the images of ``textures``, rendered once into ``dir`` in MegaDepth format (exact depth),
@@ -91,6 +94,11 @@ def build_subsets(entry: Mapping[str, Any]) -> list[PairDataset]:
         from .teacher import TeacherPairs
 
         return [TeacherPairs(entry.pop("labels"), **entry)]
+    if kind == "multiview":
+        from .teacher import TeacherPairs
+
+        entry.setdefault("dataset_name", "multiview")
+        return [TeacherPairs(entry.pop("labels"), **entry)]
     if kind == "rendered":
         render_keys = {k: entry.pop(k) for k in list(entry) if k in _RENDER_DEFAULTS}
         out_dir = entry.pop("dir")
@@ -98,7 +106,7 @@ def build_subsets(entry: Mapping[str, Any]) -> list[PairDataset]:
         entry.setdefault("img_resize", max(render_keys.get("image_size", _RENDER_DEFAULTS["image_size"])))
         entry.setdefault("dataset_name", "rendered")
         return list(build_megadepth(out_dir, index_dir, **entry))
-    raise ValueError(f"Unknown dataset type {kind!r} (homography | megadepth | rendered | teacher)")
+    raise ValueError(f"Unknown dataset type {kind!r} (homography | megadepth | rendered | teacher | multiview)")
 
 
 def build_train_set(entries: Sequence[Mapping[str, Any]], default_n: int | None, min_pairs: int = 1,

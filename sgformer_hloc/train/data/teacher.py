@@ -54,13 +54,15 @@ EVALUATION_SETS = ("middlebury_temple", "maupertuis", "megadepth_sample")
 LABEL_FORMAT = 1
 
 
-def _check_not_reserved(folder: Path) -> None:
+def check_not_reserved(folder: Path) -> None:
+    """Raise when ``folder`` is a reserved evaluation set (by name) or one of this project's pose sets."""
     reason = reserved_reason(folder.resolve(), exclude=EVALUATION_SETS)
     if reason:
         raise ValueError(f"{folder}: {reason}: reserved for evaluation, never used for training")
 
 
-def _pair_id(path0: Path, path1: Path) -> str:
+def pair_id(path0: Path, path1: Path) -> str:
+    """The label file stem of a pair of (resolved) image paths."""
     return hashlib.sha1(f"{path0}\n{path1}".encode()).hexdigest()[:16]
 
 
@@ -94,7 +96,7 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
     for f in folders:
         if not f.is_dir():
             raise FileNotFoundError(f"Image folder not found: {f}")
-        _check_not_reserved(f)
+        check_not_reserved(f)
     manifest_path = out / "manifest.json"
     settings = {"teacher": teacher, "resize_max": resize_max, "ransac_px": ransac_px, "min_inliers": min_inliers,
                 "min_ratio": min_ratio, "window": window, "format": LABEL_FORMAT}
@@ -109,7 +111,7 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
     for f in folders:
         pairs = make_pairs(list_images(f), window)[:max_pairs_per_folder]
         todo += [(p0.resolve(), p1.resolve()) for p0, p1 in pairs]
-    todo = [p for p in todo if _pair_id(*p) not in manifest["pairs"] and _pair_id(*p) not in manifest["rejected"]]
+    todo = [p for p in todo if pair_id(*p) not in manifest["pairs"] and pair_id(*p) not in manifest["rejected"]]
     logger.info("%d pairs to label with %s (%d labelled, %d rejected before)", len(todo), teacher,
                 len(manifest["pairs"]), len(manifest["rejected"]))
 
@@ -118,7 +120,7 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
 
     last = time.monotonic()
     for p0, p1 in progress(todo, desc=f"labelling ({teacher})", unit="pair"):
-        pid = _pair_id(p0, p1)
+        pid = pair_id(p0, p1)
         try:
             im0, im1 = read_image(p0, grayscale=False), read_image(p1, grayscale=False)
         except Exception as err:  # unreadable file: say so, keep going
