@@ -160,7 +160,7 @@ def test_every_shipped_recipe_loads(name):
     cfg = load_config(name)
     assert cfg["output_dir"] == f"runs/{name}" and cfg["data"]["train"]
     for source in cfg["data"]["train"]:
-        assert source["type"] in {"homography", "rendered", "teacher", "megadepth"}, source
+        assert source["type"] in {"homography", "rendered", "teacher", "multiview", "megadepth"}, source
 
 
 def test_loftr_baseline_trains_and_loads_as_loftr_matcher(image_dir, tmp_path):
