@@ -204,6 +204,8 @@ class SGFormer(nn.Module):
         if mask is not None:
             mc0, mc1 = downsample_mask(mask, 8).flatten(1).chunk(2)
         data.update(mask_c0=mc0, mask_c1=mc1)
+        if self.training:  # the coarse maps, for training terms on them (dense distillation)
+            data.update(feat_c0=c0, feat_c1=c1)
         self.coarse_matching(c0, c1, data, mc0, mc1, all_rows=return_heatmaps)
         f0, f1 = fine.chunk(2)
         win0, win1 = self.fine_preprocess(f0, f1, c0, c1, data,

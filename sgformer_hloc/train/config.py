@@ -26,6 +26,7 @@ DEFAULTS: dict[str, Any] = {
     "init_weights": None,  # checkpoint to start from (fine-tuning); conf keys must agree
     "supervision": {"depth_check": False, "depth_thr": 0.2, "half_pixel": True},
     "loss": {},  # see losses.DEFAULT_LOSS_CONF
+    "distill": {"weight": 0.0, "teacher": "xfeat"},  # dense distillation (train/distill.py); 0 = off
     "data": {
         "train": [],  # list of dataset entries, see data.build_dataset
         "batch_size": 1,  # per process

@@ -43,14 +43,15 @@ from .. import distributed
 from . import supervision
 from .config import load_config
 from .data import BalancedSampler, HomographyPairs, build_train_set, collate_pairs
+from .distill import DenseDistillation
 from .losses import SGFormerLoss
 
 logger = logging.getLogger(__name__)
 
-LOG_FIELDS = ["step", "epoch", "lr", "loss", "loss_c", "loss_f", "n_gt", "n_pred", "grad_norm",
+LOG_FIELDS = ["step", "epoch", "lr", "loss", "loss_c", "loss_f", "loss_d", "n_gt", "n_pred", "grad_norm",
               "sec_per_step"]
 VAL_FIELDS = ["step", "mma@1", "mma@3", "mma@5", "matches"]
-_STAT_KEYS = ["loss", "loss_c", "loss_f", "n_gt", "n_pred", "grad_norm"]
+_STAT_KEYS = ["loss", "loss_c", "loss_f", "loss_d", "n_gt", "n_pred", "grad_norm"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -258,10 +259,15 @@ class Trainer:
             self.model = nn.parallel.DistributedDataParallel(
                 net, device_ids=None, find_unused_parameters=c["train"]["find_unused_parameters"])
         self.loss_fn = SGFormerLoss(c["loss"])
+        self.distill_weight = float(c["distill"]["weight"])
+        self.distill = None
+        if self.distill_weight > 0:  # its head trains with the network, outside the matcher's weights
+            self.distill = DenseDistillation(int(self.model_conf["d_coarse"]), c["distill"]["teacher"]).to(self.device)
         o = c["optim"]
         self.total_batch = self.batch_size * d.world_size
         self.lr = float(o["lr"]) * self.total_batch / float(o["reference_batch"])
-        self.optimizer = torch.optim.AdamW(net.parameters(), lr=self.lr, betas=tuple(o["betas"]),
+        params = list(net.parameters()) + (list(self.distill.head.parameters()) if self.distill else [])
+        self.optimizer = torch.optim.AdamW(params, lr=self.lr, betas=tuple(o["betas"]),
                                            weight_decay=float(o["weight_decay"]))
         t = c["train"]
         limits = [int(t["max_steps"])] if t["max_steps"] else []
@@ -319,6 +325,8 @@ class Trainer:
             raise ValueError(f"{path} has no training state (a model-only checkpoint?)")
         self.net.load_state_dict(payload["model"])
         ts = payload["train_state"]
+        if self.distill is not None and ts.get("distill_head"):
+            self.distill.head.load_state_dict(ts["distill_head"])
         self.optimizer.load_state_dict(ts["optimizer"])
         self.scheduler.load_state_dict(ts["scheduler"])
         if ts.get("scaler"):
@@ -362,11 +370,13 @@ class Trainer:
             self.model(data)
         supervision.compute_supervision_fine(data, self.model_conf)
         losses = self.loss_fn(data)
+        loss_d = self.distill(data) if self.distill is not None else torch.zeros(())
+        total = losses["loss"] + self.distill_weight * loss_d
         self.optimizer.zero_grad(set_to_none=True)
-        self.scaler.scale(losses["loss"]).backward()
+        self.scaler.scale(total).backward()
         self.scaler.unscale_(self.optimizer)
         clip = self.cfg["optim"]["grad_clip"]
-        params = [p for p in self.net.parameters() if p.grad is not None]
+        params = [p for group in self.optimizer.param_groups for p in group["params"] if p.grad is not None]
         grad_norm = torch.nn.utils.clip_grad_norm_(params, float(clip) if clip else float("inf"))
         if torch.isfinite(grad_norm) or self.scaler.is_enabled():
             self.scaler.step(self.optimizer)  # GradScaler skips non-finite steps itself
@@ -375,8 +385,8 @@ class Trainer:
         self.scaler.update()
         self.scheduler.step()
         n_gt = float(data["conf_matrix_gt"].sum())
-        return {"loss": float(losses["loss"].detach()), "loss_c": float(losses["loss_c"]),
-                "loss_f": float(losses["loss_f"]), "n_gt": n_gt,
+        return {"loss": float(total.detach()), "loss_c": float(losses["loss_c"]),
+                "loss_f": float(losses["loss_f"]), "loss_d": float(loss_d.detach()), "n_gt": n_gt,
                 "n_pred": float((~data["gt_mask"]).sum()) if "gt_mask" in data else 0.0,
                 "grad_norm": float(grad_norm)}
 
@@ -419,6 +429,9 @@ class Trainer:
     def _append_csv(self, name: str, fields: Sequence[str], row: Mapping[str, Any]) -> None:
         path = self.out / name
         new = not path.is_file()
+        if not new:  # a run resumed by a version with other fields keeps its file's columns
+            with open(path, newline="") as f:
+                fields = next(csv.reader(f), None) or list(fields)
         with open(path, "a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(fields))
             if new:
@@ -445,6 +458,7 @@ class Trainer:
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else {},
             "rng": rng_all, "world_size": self.dist.world_size, "window": dict(self.window),
             "config": self.cfg, "format": 1,
+            "distill_head": self.distill.head.state_dict() if self.distill is not None else {},
         }
 
     def save(self, name: str = "last.pt") -> Path | None:
