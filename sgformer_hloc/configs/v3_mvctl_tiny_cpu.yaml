@@ -26,6 +26,6 @@ optim:
   lr: 1.0e-4
   warmup_steps: 50
 train:
-  max_steps: 2000
-  max_minutes: 60
+  max_steps: 1500
+  max_minutes: 50
   ckpt_every: 250
