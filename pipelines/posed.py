@@ -95,7 +95,7 @@ def tables(results: dict, differences: dict, reference: str, scenes: dict, resiz
         ["Method", f"AUC@10 - {reference}", "95 % interval", "decided"] + [f"{s}" for s in scene_names],
         [[lbl, f"{d['pooled'][0]:+.1f}", f"[{d['pooled'][1]:+.1f}, {d['pooled'][2]:+.1f}]",
           "better" if d["pooled"][1] > 0 else "worse" if d["pooled"][2] < 0 else "no"]
-         + [f"{d['scenes'][s][0]:+.1f}" for s in scene_names] for lbl, d in differences.items()])
+         + [f"{d['scenes'][s]:+.1f}" for s in scene_names] for lbl, d in differences.items()])
     return (f"{head}\n\nPer scene:\n\n{per_scene}\n\nPooled (bootstrap within scenes):\n\n{pooled}\n\n"
             f"Paired difference of AUC@10 against {reference} (pooled interval; per-scene differences "
             f"without intervals):\n\n{diff}")
@@ -133,9 +133,8 @@ def main(dataset: str | Path | Sequence[str | Path], outputs: str | Path,
             continue
         d = M.paired_auc_difference(errors[lbl], errors[reference], 10.0, replicates, LEVEL, seed, strata)
         differences[lbl] = {"pooled": [100 * v for v in d],
-                            "scenes": {s: [100 * v for v in M.paired_auc_difference(
-                                errors[lbl][strata == s], errors[reference][strata == s], 10.0, 1, LEVEL, seed)]
-                                for s in stats["scenes"]}}
+                            "scenes": {s: results[lbl]["scenes"][s]["auc"]["10"] - results[reference]["scenes"][s]["auc"]["10"]
+                                       for s in stats["scenes"]}}
     outputs.mkdir(parents=True, exist_ok=True)
     md = tables(results, differences, reference, stats["scenes"], resize_max)
     hio.write_text_atomic(outputs / "results.md", md + "\n")

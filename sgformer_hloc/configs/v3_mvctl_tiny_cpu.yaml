@@ -24,8 +24,10 @@ data:
       n_per_subset: 50
 optim:
   lr: 1.0e-4
-  warmup_steps: 50
+  warmup_steps: 30
 train:
-  max_steps: 1500
-  max_minutes: 50
-  ckpt_every: 250
+  max_steps: 300    # 6-7 s/step on a 2-core machine whose one-thread matmul measured 15-23 GFLOP/s
+  max_minutes: 45
+  ckpt_every: 100
+  val_every: 100
+  plot_every: 100
