@@ -192,9 +192,7 @@ def cli(argv: list[str] | None = None) -> dict:
                              f"(default: look for {datasets.MEGADEPTH_LIST_NAME} in DATASET and its "
                              "sub-folders, then *.npz there)")
     jobs.add_evaluation_arguments(parser)
-    parser.add_argument("--resize-max", type=int, default=RESIZE_MAX, help="longest image side (default: 832)")
-    parser.add_argument("--ransac-thresh", type=float, default=RANSAC_THRESH,
-                        help="RANSAC threshold in pixels, divided by the mean focal (default: 0.5)")
+    jobs.add_pose_arguments(parser, RESIZE_MAX)
     parser.add_argument("--max-pairs", type=int, default=None, help="only the first N pairs with images (default: all)")
     parser.add_argument("--figure-pairs", type=int, default=3,
                         help="pairs drawn in matches.png, evenly spread over the evaluated ones (default: 3)")

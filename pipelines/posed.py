@@ -164,9 +164,7 @@ def cli(argv: list[str] | None = None) -> dict:
     jobs.add_evaluation_arguments(parser)
     parser.add_argument("--reference", default=None,
                         help="the method that the paired differences are against (default: the first of --methods)")
-    parser.add_argument("--resize-max", type=int, default=RESIZE_MAX, help="longest image side (default: 640)")
-    parser.add_argument("--ransac-thresh", type=float, default=RANSAC_THRESH,
-                        help="RANSAC threshold in pixels, divided by the mean focal (default: 0.5)")
+    jobs.add_pose_arguments(parser, RESIZE_MAX)
     parser.add_argument("--replicates", type=int, default=REPLICATES, help="bootstrap replicates (default: 2000)")
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
     args = jobs.parse_job_args(parser, argv)

@@ -3,7 +3,8 @@
 
 - :func:`job_parser`: the job's parser (``prog``, the first paragraph of the job's docstring as
   description, a raw epilog);
-- argument groups: :func:`add_evaluation_arguments` (hpatches, megadepth, divergence),
+- argument groups: :func:`add_evaluation_arguments` (hpatches, megadepth, divergence, posed),
+  :func:`add_pose_arguments` (megadepth, posed),
   :func:`add_matcher_arguments` with :func:`setup_from_args` (the matcher set-up of
   :func:`sgformer_hloc.matching.matching_setup`) and :func:`add_localization_arguments` with
   :func:`localization_kwargs` (localize, aachen);
@@ -28,7 +29,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from . import confs, dense, matchers, retrieval
+from . import confs, dense, matchers, relpose, retrieval
 from . import io as hio
 from .errors import DatasetError, SubmissionError
 from .images import ImageError
@@ -119,6 +120,15 @@ def add_evaluation_arguments(parser: argparse.ArgumentParser, default_methods: s
     parser.add_argument("--cache", type=Path, default=None, help="cache folder (default: OUTPUTS/cache)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     add_logging_arguments(parser, verbose=None, quiet="warnings only (no progress log)")
+
+
+def add_pose_arguments(parser: argparse.ArgumentParser, resize_max: int) -> None:
+    """``--resize-max`` and ``--ransac-thresh`` of the relative-pose jobs (megadepth, posed;
+    :mod:`sgformer_hloc.relpose`)."""
+    parser.add_argument("--resize-max", type=int, default=resize_max,
+                        help=f"longest image side (default: {resize_max}; never upscaled)")
+    parser.add_argument("--ransac-thresh", type=float, default=relpose.RANSAC_THRESH,
+                        help=f"RANSAC threshold in pixels, divided by the mean focal (default: {relpose.RANSAC_THRESH:g})")
 
 
 def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "sgformer_aachen") -> None:
