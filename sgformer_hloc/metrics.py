@@ -162,7 +162,7 @@ def estimate_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
 
     Returns:
         ``(R (3, 3), t (3,) unit, inliers (N,) bool)`` or ``None`` with fewer than 5 matches or on
-        failure.
+        failure (OpenCV's solver raising on degenerate matches included).
     """
     kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
     kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
@@ -172,7 +172,11 @@ def estimate_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
     norm_thresh = thresh / f_mean
     n0, n1 = geo.normalize_keypoints(kpts0, K0), geo.normalize_keypoints(kpts1, K1)
     cv2.setRNGSeed(seed)
-    E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=norm_thresh, prob=conf, method=cv2.RANSAC)
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), threshold=norm_thresh, prob=conf, method=cv2.RANSAC)
+    except cv2.error as err:  # degenerate samples (e.g. repeated points) fail the five-point solver
+        logger.debug("findEssentialMat failed on %d matches: %s", len(kpts0), err)
+        return None
     if E is None or mask is None:
         return None
     best, best_count = None, 0

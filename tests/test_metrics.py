@@ -191,3 +191,17 @@ def test_paired_difference_known_answers():
     assert d > 0 and lo > 0 and hi >= d
     with pytest.raises(ValueError, match="same pairs"):
         M.paired_auc_difference(good, bad[:10])
+
+
+def test_estimate_pose_failure_of_the_solver_is_a_failed_pose(monkeypatch):
+    """OpenCV's five-point solver raises on some degenerate match sets (seen on real XFeat matches:
+    'solvePoly' assertion): that pair's pose fails, the evaluation goes on."""
+    import cv2
+
+    def raising(*args, **kwargs):
+        raise cv2.error("solvePoly: Assertion failed")
+
+    monkeypatch.setattr(cv2, "findEssentialMat", raising)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    pts = np.random.default_rng(0).uniform(0, 600, (50, 2))
+    assert M.estimate_pose(pts, pts + 3.0, K, K) is None

@@ -4,7 +4,7 @@ the paper's comparisons, at the ``tiny`` scale.
 kornia's ``LoFTR.forward`` builds its own data dict, so its training branch never sees the
 ground truth (``spv_*``) it needs for padding the fine-level samples. :class:`TrainableLoFTR` is
 kornia's module, unchanged parameters and state-dict keys, with a forward that runs the same
-sub-modules on the trainer's LoFTR data dict (see CONTRACT.md) and writes back what the losses
+sub-modules on the trainer's LoFTR data dict (see docs/data_contract.md) and writes back what the losses
 read: ``conf_matrix``, ``b_ids/i_ids/j_ids``, ``gt_mask``, ``mconf``, ``expec_f``. In eval mode it
 returns ``keypoints0/1``, ``scores``, ``batch_ids`` like SGFormer. Its checkpoints (``conf``
 holds the kornia config under ``kornia_config``) load with the ``loftr:PATH`` matcher.

@@ -155,7 +155,7 @@ def sparse_grid_warp(corr0: torch.Tensor, corr1: torch.Tensor, h0: int, w0: int,
 def compute_supervision_coarse(data: dict[str, Any], conf: Mapping[str, Any], *,
                                depth_check: bool = False, depth_thr: float = 0.2,
                                half_pixel: bool = True, sparse_max_dist: float = 2.0) -> None:
-    """Write LoFTR's coarse supervision into ``data`` (see module docstring and CONTRACT.md).
+    """Write LoFTR's coarse supervision into ``data`` (see module docstring and docs/data_contract.md).
 
     Writes ``conf_matrix_gt`` (B, L, S) float, ``spv_b_ids``/``spv_i_ids``/``spv_j_ids`` (long),
     ``spv_w_pt0_i`` (B, L, 2) (image-0 grid warped into image 1) and ``spv_pt1_i`` (B, S, 2) (image-1

@@ -13,7 +13,7 @@
 - tqdm progress, ``log.csv`` (per ``log_every`` steps, means over the window), ``val.csv``
   (MMA@1/3/5 px on a fixed held-in homography set), ``curves.png``.
 
-Per step (CONTRACT.md): ``compute_supervision_coarse`` -> ``model(data)`` (train mode) ->
+Per step (docs/data_contract.md): ``compute_supervision_coarse`` -> ``model(data)`` (train mode) ->
 ``compute_supervision_fine`` -> ``SGFormerLoss``.
 """
 

@@ -1,6 +1,6 @@
 """Shared data plumbing: image preparation, batch collation, mixed datasets, scene-balanced sampling.
 
-Every dataset returns un-batched samples with the CONTRACT.md fields; :func:`collate_pairs` stacks
+Every dataset returns un-batched samples with the docs/data_contract.md fields; :func:`collate_pairs` stacks
 them, zero-pads images, masks and depth maps to the largest in the batch, and fills the fields of the other kind of
 pair when a batch mixes depth and homography pairs (depth 0, K and T identity, ``H_0to1`` all zero,
 which :mod:`..supervision` reads as "no homography").
@@ -72,7 +72,7 @@ def read_gray(path: str | Path) -> np.ndarray:
 
 
 def collate_pairs(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Stack samples into a CONTRACT.md batch (see module docstring)."""
+    """Stack samples into a docs/data_contract.md batch (see module docstring)."""
     keys = set().union(*(s.keys() for s in samples))
     batch: dict[str, Any] = {}
     for key in sorted(keys):

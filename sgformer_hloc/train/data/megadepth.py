@@ -5,7 +5,7 @@ real npz archive; both load with ``np.load(path, allow_pickle=True)``. Keys: ``i
 ``depth_paths`` (relative to the data root; None for unused images), ``intrinsics`` (3x3, original
 resolution), ``poses`` (4x4 world-to-camera) and ``pair_infos`` (``((idx0, idx1), overlap, ...)``).
 
-Samples follow CONTRACT.md: images resized so the longest side is ``img_resize`` (LoFTR: 640/840;
+Samples follow docs/data_contract.md: images resized so the longest side is ``img_resize`` (LoFTR: 640/840;
 SGFormer: 832), sides floored to ``df``, zero-padded bottom-right to a square (multiple of 16) with
 validity masks (resampling with ``images.resize_to``, area when shrinking as at inference; LoFTR
 uses cv2's bilinear default); depth (key ``depth``) and K stay at the original resolution, ``scale0/1`` bridge the
