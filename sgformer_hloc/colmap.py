@@ -473,13 +473,14 @@ def track_points(rec: pycolmap.Reconstruction, min_track: int = 2, max_error: fl
             for i in sorted(rec.reg_image_ids())}
 
 
-def covisibility(rec: pycolmap.Reconstruction, min_track: int = 2, max_error: float = float("inf")
-                 ) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
+def covisibility(rec: pycolmap.Reconstruction, min_track: int = 2, max_error: float = float("inf"),
+                 seen: dict[int, set[int]] | None = None) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray]:
     """Registered image ids (sorted) and, for each pair (a < b) of them, the overlap
     ``min(|P_a & P_b| / |P_a|, |P_a & P_b| / |P_b|)`` of the 3D point sets P they observe (D2-Net /
     MegaDepth's score, the smaller direction), the number of common points and the median
-    triangulation angle (degrees) of those points; points as :func:`track_points` keeps them."""
-    seen = track_points(rec, min_track, max_error)
+    triangulation angle (degrees) of those points; points as :func:`track_points` keeps them (or
+    ``seen``, its result computed by the caller)."""
+    seen = track_points(rec, min_track, max_error) if seen is None else seen
     ids = list(seen)
     centres = {i: np.asarray(rec.images[i].projection_center()) for i in ids}
     n = len(ids)

@@ -33,7 +33,7 @@ from typing import Any, Sequence
 import numpy as np
 import pycolmap
 
-from ... import colmap
+from ... import colmap, datasets
 from ... import geometry as geo
 from ... import io as hio
 from ...progress import progress
@@ -55,7 +55,7 @@ def validation_photo_folders(roots: Sequence[str | Path]) -> set[Path]:
     for root in map(Path, roots):
         if not root.is_dir():
             continue
-        scenes = [root] if (root / "cameras.txt").is_file() else [d for d in root.iterdir() if d.is_dir()]
+        scenes = [root] if datasets.is_posed_scene(root) else [d for d in root.iterdir() if d.is_dir()]
         for scene in scenes:
             if (scene / "images").is_dir():
                 folders.add((scene / "images").resolve())
@@ -115,8 +115,9 @@ def label(models: Sequence[tuple[str | Path, str | Path]], out: str | Path, min_
     manifest.setdefault("models", {})
     for sfm, images in checked:
         rec = pycolmap.Reconstruction(str(sfm))
-        ids, ov, common, _ = colmap.covisibility(rec, min_track, max_error)
-        points = set().union(*colmap.track_points(rec, min_track, max_error).values()) if ids else set()
+        seen = colmap.track_points(rec, min_track, max_error)
+        ids, ov, common, _ = colmap.covisibility(rec, seen=seen)
+        points = set().union(*seen.values())
         keep = np.argwhere(np.triu((common >= min_common) & (ov >= overlap[0]) & (ov <= overlap[1]), 1))
         added = 0
         for a, b in progress([tuple(map(int, k)) for k in keep], desc=f"multiview {sfm.name}", unit="pair"):
