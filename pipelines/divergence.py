@@ -52,7 +52,7 @@ from sgformer_hloc import evaluation as E
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
 from sgformer_hloc.errors import DatasetError
-from sgformer_hloc.images import read_image, resize_to, resized_size
+from sgformer_hloc.images import RESIZE_MAX_HELP, parse_resize_max, read_image, resize_to, resized_size
 from sgformer_hloc.progress import progress
 
 logger = logging.getLogger("sgformer_hloc.pipelines.divergence")
@@ -370,7 +370,8 @@ def cli(argv: list[str] | None = None) -> dict:
     jobs.add_evaluation_arguments(parser)
     parser.add_argument("--max-pairs", type=int, default=MAX_PAIRS,
                         help="analyse at most N pairs (default: 10; 0 = all)")
-    parser.add_argument("--resize-max", type=int, default=RESIZE_MAX, help="longest side given to the networks (832)")
+    parser.add_argument("--resize-max", type=parse_resize_max, default=RESIZE_MAX,
+                        help=f"given to the networks: {RESIZE_MAX_HELP} (default: {RESIZE_MAX})")
     parser.add_argument("--hcr-threshold", type=float, default=D.HCR_THRESHOLD, help="T of HCR (default: 0.2)")
     parser.add_argument("--centre-threshold", type=float, default=D.CENTRE_THRESHOLD,
                         help="pixels above it define the ellipse centre (default: 0.8)")

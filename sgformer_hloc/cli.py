@@ -18,7 +18,7 @@ from pathlib import Path
 JOBS = {
     "demo": ("sgformer_hloc.pipelines.demo", "render a world, build a reference model, localize queries"),
     "match": ("sgformer_hloc.cli", "match two images and draw the matches"),
-    "dense": ("sgformer_hloc.dense", "hloc dense matching of a pairs file (torchrun: sharded)"),
+    "dense": ("sgformer_hloc.dense.__main__", "hloc dense matching of a pairs file (torchrun: sharded)"),
     "hpatches": ("sgformer_hloc.pipelines.hpatches", "HPatches MMA"),
     "megadepth": ("sgformer_hloc.pipelines.megadepth", "MegaDepth-1500 relative pose"),
     "posed": ("sgformer_hloc.pipelines.posed", "relative pose on real posed scenes, with bootstrap intervals"),
@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> None:
 
 def match_main(argv: list[str] | None = None) -> None:
     """``sgformer-match IMG0 IMG1``: match two images, print the count and time, draw them."""
+    from .images import RESIZE_MAX_HELP, parse_resize_max
     parser = argparse.ArgumentParser(
         prog="sgformer-match", description="Match two images with SGFormer and draw the matches.")
     parser.add_argument("image0", type=Path)
@@ -62,8 +63,8 @@ def match_main(argv: list[str] | None = None) -> None:
                         help="architecture preset; alone (without --weights) it means random weights")
     parser.add_argument("--weights", default=None,
                         help="checkpoint path or 'demo' (default: 'demo', the shipped weights)")
-    parser.add_argument("--resize-max", type=int, default=1024,
-                        help="longest image side fed to the network (default: 1024)")
+    parser.add_argument("--resize-max", type=parse_resize_max, default=1024,
+                        help=f"{RESIZE_MAX_HELP} (default: 1024)")
     parser.add_argument("--threshold", type=float, default=None,
                         help="coarse match threshold (default: the checkpoint's, 0.2)")
     parser.add_argument("--out", type=Path, default=Path("match.png"),
@@ -92,8 +93,8 @@ def match_main(argv: list[str] | None = None) -> None:
     start = time.perf_counter()
     try:
         out = match_pair(model, images[0], images[1], resize_max=args.resize_max)
-    except ValueError as err:
-        sys.exit(f"sgformer-match: {err}")
+    except ValueError as err:  # match_pair names its arguments image0 / image1: name the files
+        sys.exit(f"sgformer-match: {str(err).replace('image0', str(args.image0), 1).replace('image1', str(args.image1), 1)}")
     elapsed = time.perf_counter() - start
     print(f"{len(out['scores'])} matches in {elapsed:.2f} s")
     from .viz import plot_matches

@@ -14,6 +14,79 @@ class ImageError(RuntimeError):
     """An image that is missing, unreadable or not an image."""
 
 
+#: the shortest side (px, after resizing) an image may have: SGFormer matches on an 8-px coarse
+#: grid with 5x5 fine windows, so a side of fewer than 4 cells gives no match worth keeping (a
+#: 20000x300 panorama at resize_max 1024 becomes 1024x15)
+MIN_SIDE = 32
+RESIZE_MAX_HELP = "longest image side in px (images are never upscaled); 0 or 'none': no resizing"
+
+
+def check_resize_max(value: int | None) -> int | None:
+    """One meaning of ``resize_max`` everywhere (hloc's): the longest side in px, images are never
+    upscaled; None or 0 means no resizing. Negative values are refused (ValueError)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or int(value) != value:
+        raise ValueError(f"resize_max must be a whole number of pixels, 0 or None, not {value!r}")
+    if value < 0:
+        raise ValueError(f"resize_max must be >= 0 (0 or None: no resizing), not {value}")
+    return int(value) or None
+
+
+def parse_resize_max(text: str) -> int:
+    """argparse ``type`` of every ``--resize-max``: an integer >= 0; 0 or 'none' (returned as 0)
+    mean no resizing, so that a given value is never mistaken for "the default"."""
+    import argparse  # only the CLIs parse
+
+    if text.strip().lower() == "none":
+        return 0
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"an integer >= 0 or 'none', not {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (0 or 'none': no resizing), not {value}")
+    return value
+
+
+def size_problem(width: int, height: int, resized: tuple[int, int], resize_max: int | None) -> str | None:
+    """Why an image of (width, height) px, resized to ``resized`` (W, H), is too small to match."""
+    if min(width, height, *resized) < MIN_SIDE:
+        return (f"too small: {width}x{height} px, {resized[0]}x{resized[1]} px after resizing "
+                f"(resize_max {resize_max}); the shorter side must be at least {MIN_SIDE} px")
+    return None
+
+
+def as_image_array(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """An array image as uint8 gray (H, W) or RGB (H, W, 3), or one clear ValueError.
+
+    Accepted: uint8; floats in [0, 255], or in [0, 1] when the maximum is at most 1 (scaled by
+    255); other integer types within [0, 255]. Shapes: (H, W), (H, W, 1) (gray), (H, W, 3) (RGB)
+    and (H, W, 4) (RGBA, alpha dropped). Empty, two-channel, NaN or out-of-range images are refused.
+    """
+    a = np.asarray(image)
+    if a.ndim == 3 and a.shape[2] in (1, 3, 4):
+        a = a[..., 0] if a.shape[2] == 1 else a[..., :3]
+    elif a.ndim != 2:
+        raise ValueError(f"{name} has shape {a.shape}: expected (H, W) gray, (H, W, 1), (H, W, 3) RGB "
+                         "or (H, W, 4) RGBA")
+    if a.size == 0:
+        raise ValueError(f"{name} is empty (shape {np.asarray(image).shape})")
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a)
+    if a.dtype.kind not in "fiub":
+        raise ValueError(f"{name} has dtype {a.dtype}: expected uint8 or a float / integer array")
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise ValueError(f"{name} holds NaN or infinite values")
+    lo, hi = float(a.min()), float(a.max())
+    if lo < 0 or hi > 255:
+        raise ValueError(f"{name} ({a.dtype}) has values in [{lo:g}, {hi:g}]: expected [0, 255] "
+                         "(or [0, 1] for floats)")
+    if a.dtype.kind == "f" and hi <= 1.0:
+        a = a * 255.0
+    return np.clip(np.rint(a), 0, 255).astype(np.uint8)
+
+
 def read_image(path: str | Path, grayscale: bool = True) -> np.ndarray:
     """Read an image as uint8, (H, W) if ``grayscale`` else (H, W, 3) RGB.
 
@@ -61,7 +134,9 @@ def resize_to(image: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
 def resized_size(width: int, height: int, resize_max: int | None = None, dfactor: int = 1,
                  short_side: int | None = None) -> tuple[int, int]:
     """Target (W, H): longest side capped at ``resize_max`` (never upscaled) or the shorter side
-    set to ``short_side`` (if larger), then both sides floored to a multiple of ``dfactor``."""
+    set to ``short_side`` (if larger), then both sides floored to a multiple of ``dfactor``;
+    ``resize_max`` None or 0: no cap (:func:`check_resize_max`)."""
+    resize_max = check_resize_max(resize_max)
     scale = 1.0
     if resize_max is not None and max(width, height) > resize_max:
         scale = resize_max / max(width, height)

@@ -28,6 +28,7 @@ import logging
 import math
 import os
 import shlex
+import shutil
 import struct
 import sys
 import zlib
@@ -126,18 +127,65 @@ def get_matches(path: str | Path, name0: str, name1: str) -> tuple[np.ndarray, n
     return matches, scores0[idx]
 
 
+#: errno values of a full disk (ENOSPC, a quota, a file-size limit) and of a write that is not allowed
+NO_SPACE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+NOT_ALLOWED_ERRNOS = frozenset({errno.EROFS, errno.EACCES, errno.EPERM})
+
+
+def disk_error_message(err: BaseException) -> str | None:
+    """One line for an error of the disk (full, quota, read-only, not permitted), from its errno;
+    None for any other error."""
+    code = getattr(err, "errno", None)
+    where = getattr(err, "filename", None)
+    where = f" ({where})" if where else ""
+    if code in NO_SPACE_ERRNOS:
+        return (f"no space left on the device{where}: {err.strerror or os.strerror(code)}. Nothing written so far "
+                "was lost; free some space and rerun the same command to resume.")
+    if code in NOT_ALLOWED_ERRNOS:
+        return f"cannot write{where}: {err.strerror or os.strerror(code)}."
+    return None
+
+
+def check_free_space(folder: str | Path, need: int, what: str) -> None:
+    """Refuse to start writing ``need`` bytes into ``folder`` when its filesystem has less free
+    (HDF5 cannot fail cleanly halfway through a file: a full disk there ends in a crash)."""
+    folder = Path(folder)
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        raise OSError(errno.ENOSPC, f"{what} needs about {need / 2**20:.1f} MB, {free / 2**20:.1f} MB free",
+                      str(folder))
+
+
+class HDF5FileError(OSError):
+    """An HDF5 file that cannot be opened: not HDF5, damaged (e.g. truncated), or not permitted."""
+
+
 def open_h5(path: str | Path, mode: str = "r", **kwargs: Any) -> h5py.File:
-    """``h5py.File`` with a clear :class:`FileLockedError` when another process holds the file."""
+    """``h5py.File`` with one clear error naming the file, from the cause: :class:`FileLockedError`
+    (another process holds HDF5's lock), :class:`HDF5FileError` (no HDF5 signature, a damaged file,
+    no permission); a missing file stays ``FileNotFoundError``."""
     try:
         return h5py.File(str(path), mode, libver="latest" if mode == "r" else None, **kwargs)
+    except FileNotFoundError:
+        raise
     except OSError as err:
-        text = str(err).lower()
-        if "lock" in text or "resource temporarily unavailable" in text:
+        reason = str(err).split("(", 1)[-1].rstrip(")") if "(" in str(err) else str(err)
+        if err.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
             raise FileLockedError(
                 f"{path} is locked: another process has it open for writing (HDF5 file lock). "
                 "Wait for that process to finish or close the file, then retry. (Set "
                 "HDF5_USE_FILE_LOCKING=FALSE only if you are sure nobody writes it.)") from None
-        raise
+        if err.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise HDF5FileError(err.errno, f"{path} cannot be opened for "
+                                f"{'reading' if mode == 'r' else 'writing'}: {os.strerror(err.errno)}") from None
+        if Path(path).is_file() and not h5py.is_hdf5(str(path)):
+            size = Path(path).stat().st_size
+            raise HDF5FileError(f"{path} is not an HDF5 file ({size} bytes, no HDF5 signature"
+                                f"{': empty' if size == 0 else ''}); delete it or write elsewhere.") from None
+        raise HDF5FileError(f"{path} is a damaged HDF5 file ({reason}), e.g. cut short by a full disk "
+                            "or a copy that did not finish; delete it (or restore it) and rerun.") from None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -398,12 +446,17 @@ class PairJournal:
         self._f = None
         self._r = None
         self._crash_hook = None
+        self._broken = False
 
     # -- opening
     def open(self) -> PairJournal:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists() and self.path.stat().st_size > 0:
             stored, end = self._scan()
+            if stored != self.meta and not self.index:  # holds no pair: nothing to lose
+                logger.info("%s: discarded an empty journal of another configuration.", self.path)
+                self.path.unlink()
+                return self.open()
             if stored != self.meta:
                 raise JournalError(
                     f"{self.path} holds the partial results of an interrupted run with a "
@@ -482,8 +535,12 @@ class PairJournal:
         offset = self._f.tell()
         if self._crash_hook is not None:
             self._crash_hook(self._f, blob)
-        self._f.write(blob)
-        self._f.flush()
+        try:
+            self._f.write(blob)
+            self._f.flush()
+        except OSError as err:  # a full disk: the torn record is cut off when the journal reopens
+            self._broken = True
+            raise OSError(err.errno, err.strerror, str(self.path)) from None
         self.index[(name0, name1)] = (offset + _REC_HEAD.size + len(header),
                                       json.loads(header.decode()))
 
@@ -510,7 +567,11 @@ class PairJournal:
     def close(self) -> None:
         for f in (self._f, self._r):
             if f is not None:
-                f.close()
+                try:
+                    f.close()
+                except OSError:  # the buffer of a failed append cannot be flushed either
+                    if not self._broken:
+                        raise
         self._f = self._r = None
 
 

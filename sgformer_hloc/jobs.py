@@ -13,7 +13,7 @@
   tracebacks of input errors);
 - :func:`run_cli`: input errors become one line on stderr and exit status 1: :data:`CLI_ERRORS`
   in the hloc jobs (localize, aachen, reconstruct, demo), :data:`EVALUATION_ERRORS` in the
-  evaluation jobs.
+  evaluation jobs; errors of the disk (full, read-only) too, by their errno.
 
 Moved here from ``pipelines/localize.py`` (its CLI section) and ``pipelines/_common.py``
 (``add_common_arguments``, now :func:`add_evaluation_arguments`; ``setup_logging``, now part of
@@ -32,7 +32,7 @@ from typing import Any, TypeVar
 from . import confs, dense, matchers, relpose, retrieval
 from . import io as hio
 from .errors import DatasetError, SubmissionError
-from .images import ImageError
+from .images import RESIZE_MAX_HELP, ImageError, parse_resize_max
 from .matching import MATCHER_NAMES, MatchingSetup, matching_setup
 from .model import CheckpointError
 
@@ -43,7 +43,7 @@ T = TypeVar("T")
 #: The errors that the evaluation jobs (hpatches, megadepth, divergence) report in one line.
 EVALUATION_ERRORS: tuple[type[BaseException], ...] = (
     DatasetError, matchers.MatcherError, CheckpointError, ImageError,
-    hio.FileLockedError, hio.JournalError)
+    hio.FileLockedError, hio.HDF5FileError, hio.JournalError)
 #: The errors that the hloc jobs (localize, aachen, reconstruct, demo) report in one line.
 CLI_ERRORS: tuple[type[BaseException], ...] = EVALUATION_ERRORS + (
     SubmissionError, hio.PairsFileError, dense.DenseMatchingError, retrieval.RetrievalError,
@@ -91,6 +91,12 @@ def run_cli(job: str, fn: Callable[[], T], errors: tuple[type[BaseException], ..
     except errors as err:
         logger.debug("error", exc_info=True)
         sys.exit(f"{job}: error: {err}")
+    except OSError as err:  # the disk: full, read-only, not permitted (by errno, not by text)
+        message = hio.disk_error_message(err)
+        if message is None:
+            raise
+        logger.debug("error", exc_info=True)
+        sys.exit(f"{job}: error: {message}")
 
 
 def print_report(summary: str, report: dict) -> dict:
@@ -125,8 +131,8 @@ def add_evaluation_arguments(parser: argparse.ArgumentParser, default_methods: s
 def add_pose_arguments(parser: argparse.ArgumentParser, resize_max: int) -> None:
     """``--resize-max`` and ``--ransac-thresh`` of the relative-pose jobs (megadepth, posed;
     :mod:`sgformer_hloc.relpose`)."""
-    parser.add_argument("--resize-max", type=int, default=resize_max,
-                        help=f"longest image side (default: {resize_max}; never upscaled)")
+    parser.add_argument("--resize-max", type=parse_resize_max, default=resize_max,
+                        help=f"{RESIZE_MAX_HELP} (default: {resize_max})")
     parser.add_argument("--ransac-thresh", type=float, default=relpose.RANSAC_THRESH,
                         help=f"RANSAC threshold in pixels, divided by the mean focal (default: {relpose.RANSAC_THRESH:g})")
 
@@ -149,8 +155,8 @@ def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "
                    help=f"dense-matching conf (default: {default_conf})")
     g.add_argument("--match-threshold", type=float, default=None,
                    help="SGFormer coarse confidence threshold (default: the conf's 0.2)")
-    g.add_argument("--resize-max", type=int, default=None,
-                   help="longest image side given to the matcher (default: the conf's, 1024)")
+    g.add_argument("--resize-max", type=parse_resize_max, default=None,
+                   help=f"{RESIZE_MAX_HELP} (default: the conf's, 1024)")
 
 
 def setup_from_args(args: argparse.Namespace, rotation_tta: bool = False) -> MatchingSetup:
@@ -179,8 +185,16 @@ def add_localization_arguments(parser: argparse.ArgumentParser, query_pairs_defa
     g.add_argument("--ignore-two-view-tracks", action="store_true",
                    help="triangulation: drop points seen by only two db images (COLMAP's default; "
                         "default here: keep them, the poses are known)")
+    from .localization import MIN_INLIER_RATIO, MIN_INLIERS
+
     g.add_argument("--ransac-thresh", type=float, default=12.0,
                    help="absolute-pose RANSAC max reprojection error in px (default: 12, hloc)")
+    g.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
+                   help=f"inlier rule: a pose with fewer PnP inliers is a failure (default: {MIN_INLIERS}; "
+                        "0 with --min-inlier-ratio 0: every RANSAC pose counts, as hloc)")
+    g.add_argument("--min-inlier-ratio", type=float, default=MIN_INLIER_RATIO,
+                   help="inlier rule: a pose whose inliers are a smaller share of the 2D-3D "
+                        f"correspondences is a failure (default: {MIN_INLIER_RATIO:g})")
     g.add_argument("--covisibility-clustering", action="store_true",
                    help="try each covisibility cluster of the retrieved images, keep the pose with "
                         "most inliers (hloc; default: all retrieved images at once)")
@@ -193,6 +207,9 @@ def add_localization_arguments(parser: argparse.ArgumentParser, query_pairs_defa
                         "(default), 'paper' = (0.25, 2), (0.5, 5), (1, 10), or 'M,DEG M,DEG ...'")
     g.add_argument("--overwrite", action="store_true",
                    help="recompute matches and the triangulation (default: reuse them)")
+    g.add_argument("--no-estimate", action="store_true",
+                   help="do not time the first pairs before matching (default: log the planned pair "
+                        "count and the estimated matching time)")
     add_logging_arguments(g, "debug logging (tracebacks of input errors)")
 
 
@@ -205,4 +222,5 @@ def localization_kwargs(args: argparse.Namespace) -> dict[str, Any]:
             "ransac_thresh": args.ransac_thresh, "covisibility_clustering": args.covisibility_clustering,
             "fill_failed": args.fill_failed, "thresholds": args.thresholds, "seed": args.seed,
             "overwrite": args.overwrite, "two_view_tracks": not args.ignore_two_view_tracks,
-            "setup": setup_from_args(args)}
+            "min_inliers": args.min_inliers, "min_inlier_ratio": args.min_inlier_ratio,
+            "estimate": not args.no_estimate, "setup": setup_from_args(args)}

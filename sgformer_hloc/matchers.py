@@ -27,7 +27,9 @@ coordinates). Specs (``NAME[@PRESET][:WEIGHTS]``):
 
 Every matcher has ``.name``, ``.spec``, ``.weights_sha256`` (None when there are no weights),
 ``.resize_max`` (longest side given to the network/detector; None = original size) and
-``.match_threshold``.
+``.match_threshold``. The interface (:class:`Matcher`, :class:`MatcherError`, the resize and
+rescale helpers) lives in :mod:`sgformer_hloc.matcher`, shared with :mod:`sgformer_hloc.baselines`;
+it is re-exported here.
 """
 
 from __future__ import annotations
@@ -39,63 +41,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .images import resize_to, resized_size, to_gray
+from . import baselines
 from .io import file_sha256
+from .matcher import Matcher, MatcherError, TorchMatcher, prepare_image, rescale_keypoints
+from .model import build_model, match_pair
 
 logger = logging.getLogger(__name__)
 
 DEMO_WEIGHTS = Path(__file__).resolve().parent / "weights" / "demo.pt"
 SGFORMER_PRESETS = ("tiny", "outdoor")
-BASELINES = ("disk_lg", "aliked_lg", "xfeat", "xfeat_lg")  # sgformer_hloc.baselines (optional wheels)
+BASELINES = baselines.NAMES  # disk_lg, aliked_lg, xfeat, xfeat_lg (optional wheels)
 NAMES = ("sgformer", "sift", "loftr") + BASELINES
 SPEC_HELP = "sgformer[:WEIGHTS], sgformer@PRESET, sift, loftr:WEIGHTS, " + ", ".join(BASELINES)
-
-
-class MatcherError(RuntimeError):
-    """A matcher spec that cannot be loaded (unknown name, missing or unusable weights)."""
-
-
-def _rescale(kpts: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """Resized-image hloc-frame keypoints -> original image (``(k + 0.5) * s - 0.5``)."""
-    return ((np.asarray(kpts, np.float64) + 0.5) * scale - 0.5).astype(np.float32)
-
-
-def _prepare(image: np.ndarray, resize_max: int | None, dfactor: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Gray uint8 image resized to ``resize_max`` (never upscaled, sides floored to ``dfactor``) and
-    the scale (w_orig / w_new, h_orig / h_new)."""
-    gray = to_gray(np.asarray(image))
-    if gray.dtype != np.uint8:
-        raise TypeError(f"Expected a uint8 image, got {gray.dtype}")
-    h, w = gray.shape
-    size = resized_size(w, h, resize_max, dfactor)
-    return resize_to(gray, size), np.array([w / size[0], h / size[1]])
-
-
-class Matcher:
-    """Base class: ``match(image0, image1) -> {"keypoints0", "keypoints1", "scores"}``."""
-
-    name: str = "matcher"
-
-    def __init__(self, spec: str, resize_max: int | None = None, match_threshold: float | None = None,
-                 weights_sha256: str | None = None):
-        self.spec = spec
-        self.resize_max = resize_max
-        self.match_threshold = match_threshold
-        self.weights_sha256 = weights_sha256
-
-    def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
-        raise NotImplementedError
-
-    __call__ = match
-
-    def __repr__(self) -> str:
-        return (f"{type(self).__name__}(spec={self.spec!r}, resize_max={self.resize_max}, "
-                f"match_threshold={self.match_threshold})")
-
-    @staticmethod
-    def _empty() -> dict[str, np.ndarray]:
-        return {"keypoints0": np.zeros((0, 2), np.float32), "keypoints1": np.zeros((0, 2), np.float32),
-                "scores": np.zeros((0,), np.float32)}
 
 
 class SIFTMatcher(Matcher):
@@ -112,10 +69,10 @@ class SIFTMatcher(Matcher):
 
     def detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Keypoints (N, 2) in original pixels (hloc frame) and descriptors (N, 128) float32."""
-        gray, scale = _prepare(image, self.resize_max)
+        gray, scale = prepare_image(image, self.resize_max)
         kps, desc = self._sift.detectAndCompute(gray, None)
         pts = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
-        return _rescale(pts, scale), desc
+        return rescale_keypoints(pts, scale), desc
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
         k0, d0 = self.detect(image0)
@@ -140,23 +97,13 @@ class SIFTMatcher(Matcher):
         return {"keypoints0": k0[i0], "keypoints1": k1[i1], "scores": np.asarray(scores, np.float32)}
 
 
-class _TorchMatcher(Matcher):
-    def __init__(self, spec, resize_max, match_threshold, weights_sha256, device):
-        import torch
-
-        super().__init__(spec, resize_max, match_threshold, weights_sha256)
-        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-
-
-class SGFormerMatcher(_TorchMatcher):
+class SGFormerMatcher(TorchMatcher):
     """SGFormer through :func:`sgformer_hloc.build_model` and :func:`sgformer_hloc.match_pair`."""
 
     name = "sgformer"
 
     def __init__(self, spec: str, weights: str | None, preset: str | None, resize_max: int | None = None,
                  match_threshold: float | None = None, device: str | None = None):
-        from . import build_model
-
         if weights is None and preset is None:
             if not DEMO_WEIGHTS.is_file():
                 raise MatcherError(
@@ -182,8 +129,6 @@ class SGFormerMatcher(_TorchMatcher):
         self.model = model.to(self.device).eval()
 
     def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
-        from . import match_pair
-
         out = match_pair(self.model, image0, image1, resize_max=self.resize_max, device=self.device)
         return {k: np.asarray(out[k], np.float32) for k in ("keypoints0", "keypoints1", "scores")}
 
@@ -198,7 +143,7 @@ def deep_update(base: dict, update: dict) -> dict:
     return base
 
 
-class LoFTRMatcher(_TorchMatcher):
+class LoFTRMatcher(TorchMatcher):
     """kornia's LoFTR with local weights (never downloaded). Image-1 keypoints are the refined ones."""
 
     name = "loftr"
@@ -251,7 +196,7 @@ class LoFTRMatcher(_TorchMatcher):
     def match(self, image0: np.ndarray, image1: np.ndarray) -> dict[str, np.ndarray]:
         import torch
 
-        grays, scales = zip(*(_prepare(im, self.resize_max, dfactor=8) for im in (image0, image1)))
+        grays, scales = zip(*(prepare_image(im, self.resize_max, dfactor=8) for im in (image0, image1)))
         data = {f"image{i}": torch.from_numpy(g).float()[None, None].to(self.device) / 255.0
                 for i, g in enumerate(grays)}
         with torch.inference_mode():
@@ -259,7 +204,7 @@ class LoFTRMatcher(_TorchMatcher):
         out = {"scores": pred["confidence"].float().cpu().numpy().astype(np.float32)}
         for i in (0, 1):
             k = pred[f"keypoints{i}"].double().cpu().numpy() - 0.5  # kornia: reference frame -> hloc frame
-            out[f"keypoints{i}"] = _rescale(k, scales[i])
+            out[f"keypoints{i}"] = rescale_keypoints(k, scales[i])
         return out
 
 
@@ -301,8 +246,6 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
     if name in BASELINES:
         if weights or preset:
             raise MatcherError(f"{name!r} uses the weights shipped in its wheel; it takes no weights or preset: {spec!r}")
-        from . import baselines
-
         try:
             return baselines.load(spec, name, resize_max, match_threshold, device, **kwargs)
         except baselines.BaselineUnavailable as err:
@@ -310,5 +253,5 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
     raise MatcherError(f"Unknown matcher {spec!r}: expected {SPEC_HELP}")
 
 
-__all__ = ["Matcher", "MatcherError", "BASELINES", "NAMES", "SIFTMatcher", "SGFormerMatcher", "LoFTRMatcher", "load", "parse_spec",
+__all__ = ["Matcher", "MatcherError", "TorchMatcher", "BASELINES", "NAMES", "SIFTMatcher", "SGFormerMatcher", "LoFTRMatcher", "load", "parse_spec",
            "file_sha256", "DEMO_WEIGHTS"]

@@ -48,3 +48,16 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield torch
     torch.set_num_threads(before)
+
+
+def run_python(code: str, *args, env: dict[str, str] | None = None, unset: tuple[str, ...] = (),
+               check: bool = False) -> "subprocess.CompletedProcess[str]":
+    """``python -c CODE ARGS...`` in a fresh interpreter (this one's executable; text output
+    captured). ``env``: variables added to this process's environment, ``unset``: variables left
+    out of it; ``check``: raise when it fails. Test modules take it as ``from conftest import
+    run_python``, as :func:`load_job`."""
+    import subprocess
+
+    full_env = {k: v for k, v in os.environ.items() if k not in unset} | (env or {})
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], env=full_env, capture_output=True,
+                          text=True, check=check)

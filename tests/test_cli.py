@@ -6,10 +6,14 @@ import sys
 import cv2
 import numpy as np
 
+from conftest import run_python
+
+MATCH_MAIN = "import sys; from sgformer_hloc.cli import match_main; match_main(sys.argv[1:])"
+
 
 def run(*args):
-    code = "import sys; from sgformer_hloc.cli import match_main; match_main(sys.argv[1:])"
-    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True)
+    """``sgformer-match ARGS...`` in a fresh interpreter."""
+    return run_python(MATCH_MAIN, *args)
 
 
 def test_missing_and_corrupt_images_give_one_line_error(tmp_path):

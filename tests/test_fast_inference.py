@@ -19,6 +19,8 @@ from sgformer_hloc.model.coarse import blockwise_dual_softmax_stats, dual_softma
 from sgformer_hloc.model.fine import gather_windows
 from sgformer_hloc.model.sgformer import default_conf
 
+from conftest import run_python
+
 warnings.filterwarnings("ignore", message="SGFormer built with random weights")
 
 FIXTURE = Path(__file__).parent / "data" / "demo_matches_v1.npz"
@@ -156,13 +158,8 @@ def test_attention_keeps_its_fast_kernel_when_another_library_turns_flash_off():
 
 
 def _fresh_process(code: str, env: dict[str, str] | None = None) -> str:
-    import os
-    import subprocess
-    import sys
-
-    full_env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"} | (env or {})
-    return subprocess.run([sys.executable, "-c", code], env=full_env, capture_output=True, text=True,
-                          check=True).stdout.strip()
+    """stdout of ``code`` in a fresh interpreter that has no THP_MEM_ALLOC_ENABLE unless ``env`` sets it."""
+    return run_python(code, env=env, unset=("THP_MEM_ALLOC_ENABLE",), check=True).stdout.strip()
 
 
 FAULTS = ("import os, resource, torch\n"

@@ -10,7 +10,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from ..images import image_to_tensor, resize_to, resized_size, to_gray
+from ..images import as_image_array, image_to_tensor, resize_to, resized_size, size_problem, to_gray
 from .sgformer import ARCH_KEYS, PRESETS, RUNTIME_KEYS, SGFormer, default_conf, make_conf
 
 logger = logging.getLogger(__name__)
@@ -58,7 +58,10 @@ def load_checkpoint(path: str | Path) -> tuple[dict, dict, dict]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # truncated zip, not a torch file, unsafe pickle...
-        raise CheckpointError(f"Cannot read checkpoint {path}: {type(err).__name__}: {err}") from None
+        # torch's message advises weights_only=False, which would run the file's code: not passed on
+        raise CheckpointError(f"Cannot read checkpoint {path} ({path.stat().st_size} bytes): not a "
+                              f"PyTorch checkpoint of tensors and plain data ({type(err).__name__}); a "
+                              "truncated download or another kind of file") from None
     if not isinstance(payload, dict) or "model" not in payload or "conf" not in payload:
         raise CheckpointError(f"{path} is not an sgformer-hloc checkpoint (no 'model'/'conf' entries)")
     return payload["model"], payload["conf"], payload
@@ -122,7 +125,20 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
     try:
         return model_from_state(state, conf, **overrides)
     except (RuntimeError, ValueError, KeyError) as err:
-        raise CheckpointError(f"{path} does not fit the SGFormer architecture: {err}") from None
+        raise CheckpointError(_misfit(path, state, conf, preset, err)) from None
+
+
+def _misfit(path: Path, state: dict, conf: dict, preset: str | None, err: Exception) -> str:
+    """One line on a checkpoint whose tensors do not fit SGFormer: the file, its architecture and
+    the expected one, and a few of the keys (load_state_dict lists them all, kilobytes of them)."""
+    expected = set(SGFormer(make_conf(conf.get("preset") or preset or "outdoor")).state_dict())
+    missing, unexpected = sorted(expected - set(state)), sorted(set(state) - expected)
+    arch = conf.get("arch") or conf.get("name") or conf.get("preset") or "unknown"
+    detail = (f"{len(missing)} tensors missing (e.g. {', '.join(missing[:3])}), {len(unexpected)} unexpected "
+              f"(e.g. {', '.join(unexpected[:3])})" if missing or unexpected else
+              str(err).strip().splitlines()[0][:300])
+    return (f"{path} does not fit SGFormer '{conf.get('preset') or preset or 'outdoor'}': the checkpoint holds "
+            f"a '{arch}' model; {detail}")
 
 
 def model_from_state(state: dict, conf: dict, **overrides) -> SGFormer:
@@ -137,17 +153,24 @@ def model_from_state(state: dict, conf: dict, **overrides) -> SGFormer:
 @torch.inference_mode()
 def match_pair(model: SGFormer, image0: np.ndarray, image1: np.ndarray,
                resize_max: int | None = None, device: str | torch.device | None = None) -> dict:
-    """Match two uint8 numpy images (gray or RGB). Returns numpy keypoints0, keypoints1 (N, 2) in
-    original pixels (hloc frame: pixel centres at integer coordinates) and scores (N,).
+    """Match two numpy images. Returns numpy keypoints0, keypoints1 (N, 2) in original pixels
+    (hloc frame: pixel centres at integer coordinates) and scores (N,).
 
+    Accepted (:func:`sgformer_hloc.images.as_image_array`): uint8, or floats in [0, 255] or in
+    [0, 1] (by their range); gray (H, W) or (H, W, 1), RGB or RGBA; after resizing to
+    ``resize_max`` (longest side; None or 0: no resizing) the shorter side must be at least
+    :data:`sgformer_hloc.images.MIN_SIDE` px. Anything else is a ValueError naming the image.
     Image 1 carries the sub-pixel refined points; image-0 points sit on the coarse grid.
     """
     device = device or next(model.parameters()).device
     tensors, scales = [], []
-    for image in (image0, image1):
-        gray = to_gray(np.asarray(image))
+    for name, image in (("image0", image0), ("image1", image1)):
+        gray = to_gray(as_image_array(image, name))
         h, w = gray.shape
         size = resized_size(w, h, resize_max)
+        problem = size_problem(w, h, size, resize_max)
+        if problem:
+            raise ValueError(f"{name} is {problem}")
         tensors.append(image_to_tensor(resize_to(gray, size)).to(device))
         scales.append(np.array([w / size[0], h / size[1]], dtype=np.float32))
     pred = model({"image0": tensors[0], "image1": tensors[1]})

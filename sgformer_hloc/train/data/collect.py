@@ -6,7 +6,7 @@ Nothing is downloaded: the sources are folders already on the machine, e.g. the 
 installed Debian wallpaper packages (``/usr/share/backgrounds``, ``/usr/share/wallpapers``, ...) or
 a cloned repository. The output folder is directly usable as the ``images:`` folder of a
 ``type: homography`` training source (see :mod:`.homography`): a flat folder of ``.jpg`` files (a
-suffix of ``homography.IMAGE_EXTENSIONS``, so ``list_images`` finds them) plus ``manifest.json``.
+suffix of ``constants.IMAGE_EXTENSIONS``, so ``list_images`` finds them) plus ``manifest.json``.
 
 Per source file (JPEG / PNG / WebP, folders walked recursively, symlinks followed once):
 
@@ -78,7 +78,7 @@ from typing import Any, Iterable, Sequence
 import cv2
 import numpy as np
 
-from .homography import IMAGE_EXTENSIONS
+from .constants import IMAGE_EXTENSIONS
 
 logger = logging.getLogger(__name__)
 

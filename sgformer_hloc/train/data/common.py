@@ -22,6 +22,8 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from ...images import read_image, resize_to
+from ..supervision import INVALID_COORD
+from .constants import MAX_CORR
 
 _FILL = {
     "depth0": lambda: torch.zeros(1, 1), "depth1": lambda: torch.zeros(1, 1),
@@ -35,9 +37,6 @@ _FILL = {
 
 
 def _invalid_corr() -> torch.Tensor:
-    from ..supervision import INVALID_COORD
-    from .teacher import MAX_CORR
-
     return torch.full((MAX_CORR, 2), INVALID_COORD)
 
 

@@ -32,10 +32,9 @@ import torch
 
 from ...images import read_image
 from .common import PairDataset, sample_rng
+from .constants import IMAGE_EXTENSIONS
 
 logger = logging.getLogger(__name__)
-
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 
 DEFAULT_VIEWPOINT: dict[str, Any] = {
     "crop": (0.6, 1.0),

@@ -39,16 +39,16 @@ import numpy as np
 import torch
 
 from ... import io as hio
-from ...images import read_image
+from ...images import RESIZE_MAX_HELP, parse_resize_max, read_image
 from ..supervision import INVALID_COORD as INVALID
 from .collect import reserved_reason
 from .common import PairDataset, read_gray, resize_pad
+from .constants import MAX_CORR
 from .homography import list_images
 from ...progress import progress
 
 logger = logging.getLogger(__name__)
 
-MAX_CORR = 2048  # rows of corr0 / corr1 per sample (a random subset when a pair has more)
 #: this project's real pose sets (benchmarks/accuracy.py), refused beside collect's RESERVED_NAMES
 EVALUATION_SETS = ("middlebury_temple", "maupertuis", "megadepth_sample")
 LABEL_FORMAT = 1
@@ -194,7 +194,8 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--teacher", default="disk_lg", help="matcher spec of the teacher (disk_lg or aliked_lg)")
     parser.add_argument("--window", type=int, default=None, help="pair each image with its K next ones only "
                         "(sequences); default: all pairs of a folder")
-    parser.add_argument("--resize-max", type=int, default=1024, help="longest side given to the teacher")
+    parser.add_argument("--resize-max", type=parse_resize_max, default=1024,
+                        help=f"given to the teacher: {RESIZE_MAX_HELP} (default: 1024)")
     parser.add_argument("--ransac-px", type=float, default=1.0, help="epipolar threshold at the teacher's resolution")
     parser.add_argument("--min-inliers", type=int, default=60, help="pairs with fewer verified matches are rejected")
     parser.add_argument("--min-ratio", type=float, default=0.3, help="minimum inlier ratio of a kept pair")
