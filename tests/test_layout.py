@@ -71,3 +71,107 @@ def test_the_check_catches_pipeline_imports(tmp_path):
                    "import sgformer_hloc.pipelines\n\ndef f():\n    from .reconstruct import plot_model\n"
                    "from sgformer_hloc import jobs\nimport sgformer_hloc.pipelines_extra\nimport numpy\n")
     assert [line.split(":")[0] for line in pipeline_imports(src)] == ["1", "2", "3", "4", "5", "6", "9"]
+
+
+# ----------------------------------------------------------------------------------------------
+# The library: no import cycles (imports inside functions counted), no oversized files
+
+LIBRARY = Path(__file__).resolve().parents[1] / "sgformer_hloc"
+MAX_LINES = 800
+
+
+def _module_name(path: Path, root: Path) -> str:
+    parts = list(path.relative_to(root.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(root: Path) -> dict[str, set[str]]:
+    """{module: the modules of ``root``'s package it imports}, from every import statement of
+    every module (function-level ones too); ``from pkg import name`` counts as importing
+    ``pkg.name`` when that is a module, else ``pkg``."""
+    files = {_module_name(p, root): p for p in root.rglob("*.py")}
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    for mod, path in files.items():
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    target = ".".join(base + ([node.module] if node.module else []))
+                else:
+                    target = node.module or ""
+                for alias in node.names:
+                    name = f"{target}.{alias.name}"
+                    hit = name if name in files else target if target in files else None
+                    if hit and hit != mod:
+                        graph[mod].add(hit)
+            elif isinstance(node, ast.Import):
+                graph[mod].update(a.name for a in node.names if a.name in files and a.name != mod)
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                cycles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(cycles)
+
+
+def test_no_import_cycles_in_the_library():
+    cycles = import_cycles(import_graph(LIBRARY))
+    assert not cycles, "import cycles (give the shared piece one home below both):\n" + \
+        "\n".join(" <-> ".join(c) for c in cycles)
+
+
+def test_the_cycle_check_sees_function_level_imports(tmp_path):
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from .b import x\n")
+    (pkg / "b.py").write_text("def f():\n    from . import a\n")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "c.py").write_text("from ..a import y\nimport pkg.sub\n")
+    (pkg / "d.py").write_text("from pkg.sub import c\n")
+    assert import_cycles(import_graph(pkg)) == [["pkg.a", "pkg.b"]]
+    (pkg / "sub" / "__init__.py").write_text("from pkg import d\n")
+    assert import_cycles(import_graph(pkg)) == [["pkg.a", "pkg.b"], ["pkg.d", "pkg.sub", "pkg.sub.c"]]
+
+
+def test_no_library_file_is_oversized():
+    long = {str(p.relative_to(LIBRARY)): n for p in sorted(LIBRARY.rglob("*.py"))
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES}
+    assert not long, f"split these by concern (over {MAX_LINES} lines): {long}"
+
+
+def test_dense_main_reads_as_the_steps_of_a_run():
+    tree = ast.parse((LIBRARY / "dense" / "__init__.py").read_text(encoding="utf-8"))
+    main = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == "main")
+    assert main.end_lineno - main.lineno + 1 < 100

@@ -110,7 +110,7 @@ class _Failure:
 
 def _on_rank0(dinfo: distributed.DistInfo, fn: Callable[[], Any], what: str) -> Any:
     """``fn()`` on rank 0, its result broadcast to every rank; a failure there stops every rank
-    (rank 0 raises it, the others a :class:`DenseMatchingError` saying what rank 0 failed to do)."""
+    (rank 0 raises it, the others a :class:`DenseMatchingError`: "Rank 0 <what>: <its error>")."""
     result: Any = None
     error: BaseException | None = None
     if dinfo.is_main:
@@ -124,7 +124,7 @@ def _on_rank0(dinfo: distributed.DistInfo, fn: Callable[[], Any], what: str) -> 
     if error is not None:
         raise error
     if isinstance(shared, _Failure):
-        raise DenseMatchingError(f"Rank 0 failed to {what}: {shared.message}")
+        raise DenseMatchingError(f"Rank 0 {what}: {shared.message}")
     return shared
 
 
@@ -223,7 +223,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
         stack.callback(dinfo.close)
         # plan: rank 0, under the run locks (stored pairs, journals, every image checked)
         plan: Plan = _on_rank0(dinfo, lambda: plan_run(stack, run, pairs, image_dir, overwrite,
-                                                       num_workers, __version__), "plan the run")
+                                                       num_workers, __version__), "refused the run")
         stats.pairs_total, stats.pairs_from_journal = plan.pairs_total, plan.pairs_from_journal
         if not plan.pending:
             if dinfo.is_main:
@@ -254,7 +254,7 @@ def main(conf: dict, pairs: Path, image_dir: Path, export_dir: Path | None = Non
         # merge and commit: rank 0 writes every journal into the files
         try:
             _on_rank0(dinfo, lambda: _merge_journals(run, plan, reports, failed, dinfo, max_kps,
-                                                     overwrite, crash, stats), "write the files")
+                                                     overwrite, crash, stats), "failed to write the files")
         except DenseMatchingError:
             if failed is not None:  # this rank's own failure says more than rank 0's report of it
                 raise failed from None
