@@ -10,8 +10,14 @@ layouts (v1.1: COLMAP model; v1.0: NVM model converted to ``<outputs>/sfm_nvm``;
 auto`` tells them apart) and the steps: :func:`sgformer_hloc.localization.localize` with db pairs
 from covisibility, query pairs from ``--query-pairs``, else the first ``pairs-query-netvlad*.txt``
 of the dataset folder (or its ``pairs/``), else the built-in retrieval, and the validated
-submission ``Aachen-v1.x_<matcher>_<retrieval>.txt``. Failed queries are listed in the log and
-``*_report.json``, and written with the best retrieved image's pose only with ``--fill-failed``.
+submission ``Aachen-v1.x_<matcher>_<retrieval>.txt`` (the retrieval with the count used: ``vlad25``
+when ``--num-retrieved 50`` meets 25 db images; the report's settings give both). Before matching
+the log gives the pairs to match and the time estimated from the first pairs. A query is localized
+only when its pose passes the inlier rule (``--min-inliers``, ``--min-inlier-ratio``); failed
+queries are listed in the log and ``*_report.json``, and written with the best retrieved image's
+pose only with ``--fill-failed``. A posed scene becomes such a dataset with
+``pipelines.posed_to_aachen``; ``pipelines.score_localization`` scores the submission
+(``docs/localization_posed.md``).
 """
 
 from __future__ import annotations

@@ -12,8 +12,11 @@ module docstring gives the steps): the reference model re-triangulated with the 
 ``pipelines.reconstruct``), query pairs from ``--query-pairs`` or the built-in retrieval, matching,
 absolute poses (``--covisibility-clustering``: per cluster of the retrieved images), then the
 submission ``<name>.txt``, ``<name>_report.json`` and, with ``--ground-truth``, recall at
-``--thresholds`` per condition. Failed queries are listed in the log and the report, and written
-with the pose of the best retrieved db image only with ``--fill-failed``.
+``--thresholds`` per condition. Before matching the log gives the pairs to match and the time
+estimated from the first pairs (``--no-estimate``: not timed). A query is localized only when its
+pose passes the inlier rule (``--min-inliers``, ``--min-inlier-ratio``; 0 and 0: every RANSAC pose,
+as hloc). Failed queries are listed in the log and the report, and written with the pose of the
+best retrieved db image only with ``--fill-failed``.
 """
 
 from __future__ import annotations

@@ -21,28 +21,39 @@ known-pose triangulation with CALIBRATED two-view geometries (pycolmap 4.2.1), q
 ``query_pairs``, else the first ``pairs-query-netvlad*.txt`` found in the dataset folder (or its
 ``pairs/``; :func:`find_query_pairs`), else the built-in retrieval; localization with
 ``estimate_and_refine_absolute_pose`` (``ransac_thresh`` 12 px, seeded) and optional
-covisibility clustering; the submission ``Aachen-v1.x_<matcher>_<retrieval>.txt`` is validated
-(every query once, unit quaternions, file names only). Failed queries are counted and listed in
-the log and ``*_report.json``, and written with the best retrieved image's pose only with
-``fill_failed``.
+covisibility clustering and the inlier rule; the submission
+``Aachen-v1.x_<matcher>_<retrieval>.txt`` (retrieval count used) is validated (every query once,
+unit quaternions, file names only). Failed queries are counted and listed in the log and
+``*_report.json``, and written with the best retrieved image's pose only with ``fill_failed``.
+
+Posed scenes (``docs/localization_posed.md``): :func:`posed_to_aachen` writes one in the v1.1
+layout (every second view by sorted name a db image, :func:`split_posed_views`; the true query
+poses aside in ``ground_truth/``), :func:`score` / :func:`score_submission` score a submission
+against them (per-query errors, recall, medians, failures; position thresholds scaled by
+:func:`scene_size` / :data:`SCENE_SIZE_REFERENCE_M` for scenes in arbitrary units).
 
 Moved here from ``pipelines/aachen.py``, which keeps the job's ``main`` and ``cli``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import re
-from collections.abc import Sequence
+import shutil
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pycolmap
 
+from . import datasets
 from . import geometry as geo
+from . import io as hio
 from . import localization
-from .errors import LocalizationError
+from .errors import DatasetError, LocalizationError
+from .metrics import read_pose_file, write_pose_file
 from .matching import MatchingSetup, matching_setup
 
 logger = logging.getLogger(__name__)
@@ -51,6 +62,17 @@ V11_MODEL = "3D-models/aachen_v_1_1"
 V10_NVM = "3D-models/aachen_cvpr2018_db.nvm"
 V10_INTRINSICS = "3D-models/database_intrinsics.txt"
 QUERY_GLOB = "queries/*_time_queries_with_intrinsics.txt"
+#: Where :func:`posed_to_aachen` writes the true query poses (submission format) and the facts of
+#: the conversion: outside ``queries/`` and ``3D-models/``, so the aachen job never reads them.
+POSED_GROUND_TRUTH = "ground_truth/query_poses.txt"
+POSED_CONVERSION = "ground_truth/conversion.json"
+POSED_QUERY_FOLDER = "query/day/posed"
+UNITS = ("metric", "arbitrary")
+#: Scenes in arbitrary units: the position thresholds are scaled by scene size / this many metres,
+#: the scene size being the median distance between the database camera centres
+#: (:func:`scene_size`); i.e. the metric thresholds are read as if the scene were a 3 m room
+#: (hololens_room, metric, has 3.24 m: its scaled thresholds are 1.08 x the metric ones).
+SCENE_SIZE_REFERENCE_M = 3.0
 
 
 class AachenLayoutError(LocalizationError):
@@ -276,6 +298,254 @@ def colmap_from_nvm(nvm: Path, image_dir: Path, output: Path, intrinsics: Path |
 
 
 # =============================================================================================
+# A posed scene in the Aachen v1.1 layout
+# =============================================================================================
+def split_posed_views(names: Sequence[str]) -> tuple[list[str], list[str]]:
+    """The split rule of :func:`posed_to_aachen`: the views sorted by name, the 1st, 3rd, 5th ...
+    (even positions) are database images, the 2nd, 4th ... are queries. On a video sequence every
+    query then has db neighbours on both sides."""
+    order = sorted(names)
+    return order[0::2], order[1::2]
+
+
+def posed_to_aachen(scene: str | Path, out: str | Path, units: str = "arbitrary",
+                    link: bool = False, overwrite: bool = False) -> dict:
+    """Write a posed scene (:func:`sgformer_hloc.datasets.read_posed_cameras`: ``images/``,
+    ``cameras.txt``) as an Aachen v1.1-layout dataset in ``out``:
+
+    - ``images_upright/db/<name>`` (database views, :func:`split_posed_views`) and
+      ``images_upright/query/day/posed/<name>`` (queries), copied (``link``: symbolic links);
+    - ``3D-models/aachen_v_1_1/{cameras,images,points3D}.txt``: a COLMAP text model of the db
+      views with their true poses and no 3D points (one PINHOLE camera per image, principal point
+      in COLMAP's pixel frame: the posed format's OpenCV cx, cy + 0.5);
+    - ``queries/day_time_queries_with_intrinsics.txt`` (``name PINHOLE W H fx fy cx cy``);
+    - ``ground_truth/query_poses.txt``: the true query poses (``basename qw qx qy qz tx ty tz``,
+      world-to-camera), and ``ground_truth/conversion.json`` (split, ``units``, source). The aachen
+      job never reads ``ground_truth/``; the score_localization job (and ``--ground-truth``) do.
+
+    ``units``: ``metric`` when the poses are in metres (hololens_room), ``arbitrary`` otherwise
+    (fox, any SfM scene: the scorer then scales the position thresholds by the scene's size).
+    Views whose image file is missing are skipped (logged). Returns the conversion facts."""
+    scene, out = Path(scene), Path(out)
+    if units not in UNITS:
+        raise DatasetError(f"units must be one of {UNITS}, not {units!r}")
+    if not datasets.is_posed_scene(scene):
+        raise DatasetError(f"{scene} is not a posed scene (needs {datasets.POSED_IMAGES}/, "
+                           f"{datasets.POSED_CAMERAS} and {datasets.POSED_PAIRS})")
+    cams = datasets.read_posed_cameras(scene / datasets.POSED_CAMERAS)
+    image_dir = scene / datasets.POSED_IMAGES
+    missing = sorted(n for n in cams if not (image_dir / n).is_file())
+    if missing:
+        logger.warning("%d views of %s have no image and are skipped: %s", len(missing), scene, missing[:5])
+    names = [n for n in cams if n not in set(missing)]
+    base = {}
+    for n in names:
+        if base.setdefault(Path(n).name, n) != n:
+            raise DatasetError(f"{scene}: {base[Path(n).name]} and {n} share a file name (the "
+                               "submission names queries by file name)")
+    db, queries = split_posed_views(names)
+    if len(db) < 2 or not queries:
+        raise DatasetError(f"{scene}: {len(names)} views with images; the split needs at least 3")
+    if out.exists():
+        if not overwrite and any(out.iterdir()):
+            raise DatasetError(f"{out} exists and is not empty (pass overwrite to replace it)")
+        for sub in ("images_upright", "3D-models", "queries", "ground_truth"):
+            if (out / sub).is_symlink() or (out / sub).is_file():
+                (out / sub).unlink()
+            elif (out / sub).is_dir():
+                shutil.rmtree(out / sub)
+    images_out = out / "images_upright"
+    rel = {n: f"db/{n}" for n in db} | {n: f"{POSED_QUERY_FOLDER}/{n}" for n in queries}
+    sizes = {}
+    for n in names:
+        dst = images_out / rel[n]
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if link:
+            dst.symlink_to((image_dir / n).resolve())
+        else:
+            shutil.copy2(image_dir / n, dst)
+        sizes[n] = _image_size(image_dir / n)
+
+    def pinhole(n: str) -> pycolmap.Camera:
+        K = cams[n][0]
+        w, h = sizes[n]
+        return pycolmap.Camera(model="PINHOLE", width=w, height=h,
+                               params=np.array([K[0, 0], K[1, 1], K[0, 2] + geo.HLOC_TO_COLMAP,
+                                                K[1, 2] + geo.HLOC_TO_COLMAP]))
+
+    rec = pycolmap.Reconstruction()
+    for idx, n in enumerate(db, 1):
+        cam = pinhole(n)
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height,
+                                                        params=np.asarray(cam.params), camera_id=idx))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=rel[n], camera_id=idx, image_id=idx),
+                                         pycolmap.Rigid3d(cams[n][1][:3]))
+    model_dir = out / V11_MODEL
+    model_dir.mkdir(parents=True, exist_ok=True)
+    rec.write_text(str(model_dir))
+    lines = []
+    for n in queries:
+        cam = pinhole(n)
+        lines.append(" ".join([rel[n], "PINHOLE", str(cam.width), str(cam.height)]
+                              + [f"{v:.10g}" for v in cam.params]))
+    qfile = out / "queries" / "day_time_queries_with_intrinsics.txt"
+    qfile.parent.mkdir(parents=True, exist_ok=True)
+    hio.write_text_atomic(qfile, "\n".join(lines) + "\n")
+    gt = write_pose_file(out / POSED_GROUND_TRUTH, {Path(n).name: cams[n][1] for n in queries})
+    source = scene / "SOURCE.txt"
+    facts = {"scene": str(scene), "scene_name": scene.name, "units": units,
+             "split": "views sorted by name: even positions (1st, 3rd, ...) db, odd positions queries",
+             "num_db": len(db), "num_queries": len(queries), "skipped_without_image": missing,
+             "db": [rel[n] for n in db], "queries": [rel[n] for n in queries],
+             "ground_truth": str(gt), "query_list": str(qfile), "model": str(model_dir),
+             "source": source.read_text(encoding="utf-8") if source.is_file() else None}
+    hio.write_json_atomic(out / POSED_CONVERSION, facts)
+    logger.info("Posed scene %s -> %s: %d db images (model without points), %d day queries, true "
+                "query poses in %s (units: %s).", scene, out, len(db), len(queries), gt, units)
+    return {**facts, "root": out, "images": images_out, "queries_file": qfile}
+
+
+def read_conversion(dataset: str | Path) -> dict | None:
+    """The ``ground_truth/conversion.json`` that :func:`posed_to_aachen` wrote, or None."""
+    path = Path(dataset) / POSED_CONVERSION
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+
+
+# =============================================================================================
+# Scoring a submission against true poses
+# =============================================================================================
+def scene_size(rec: pycolmap.Reconstruction | Mapping[str, np.ndarray]) -> float:
+    """The median distance between the camera centres of the registered images of a model (or of
+    ``{name: 4x4 world-to-camera}`` poses), over all pairs: the size of a scene in its own units."""
+    if isinstance(rec, Mapping):
+        centres = np.array([-np.asarray(T)[:3, :3].T @ np.asarray(T)[:3, 3] for T in rec.values()])
+    else:
+        centres = np.array([im.projection_center() for im in rec.images.values() if im.has_pose])
+    if len(centres) < 2:
+        raise LocalizationError(f"The scene size needs at least 2 camera centres, got {len(centres)}")
+    i, j = np.triu_indices(len(centres), 1)
+    return float(np.median(np.linalg.norm(centres[i] - centres[j], axis=1)))
+
+
+def scaled_thresholds(thresholds: Sequence[tuple[float, float]], scale: float
+                      ) -> tuple[tuple[float, float], ...]:
+    """Position thresholds times ``scale``, rotation thresholds as they are."""
+    return tuple((float(m) * scale, float(d)) for m, d in thresholds)
+
+
+def score_submission(submission: str | Path, ground_truth: str | Path | Mapping[str, np.ndarray],
+                     queries: localization.Queries | Mapping[str, str] | Sequence[str] | None = None,
+                     thresholds: str | Sequence[tuple[float, float]] = "aachen", units: str = "metric",
+                     size: float | None = None, report: str | Path | Mapping | None = None) -> dict:
+    """Score a submission against true poses (:func:`sgformer_hloc.localization.evaluate`, which
+    the jobs' ``--ground-truth`` use too, plus the per-query rows and the failures): per-query
+    position / rotation errors, recall at ``thresholds`` and median errors (failures count as
+    infinite errors), per condition, and the failed queries listed.
+
+    ``units``: ``metric`` (thresholds in metres) or ``arbitrary``: the position thresholds are
+    multiplied by ``size / SCENE_SIZE_REFERENCE_M`` (``size``: :func:`scene_size` of the
+    database cameras; required then). ``report``: the localization ``*_report.json`` (default:
+    the one beside the submission, when there): a query it lists as failed is a failure even when
+    ``--fill-failed`` gave it a line (its filled pose is scored as submitted, as the benchmark
+    would), and its inlier counts join the per-query rows."""
+    submission = Path(submission)
+    thresholds = localization.parse_thresholds(thresholds)
+    gt = read_pose_file(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
+    if units not in ("metric", "arbitrary"):
+        raise LocalizationError(f"units must be 'metric' or 'arbitrary', not {units!r}")
+    if units == "arbitrary" and not (size and size > 0):
+        raise LocalizationError("Scoring a scene in arbitrary units needs its size (median distance "
+                                "between the database camera centres)")
+    scale = size / SCENE_SIZE_REFERENCE_M if units == "arbitrary" else 1.0
+    condition = localization.query_conditions(queries) if queries is not None else {n: "all" for n in gt}
+    if report is None and submission.with_name(submission.stem + "_report.json").is_file():
+        report = submission.with_name(submission.stem + "_report.json")
+    if isinstance(report, (str, Path)):
+        report = json.loads(Path(report).read_text(encoding="utf-8"))
+    details = {Path(n).name: r for n, r in (report or {}).get("queries", {}).items()}
+    reported_failed = {Path(n).name for n in (report or {}).get("failed", [])}
+    evals = localization.evaluate(submission, gt, condition, thresholds, scale)
+    submitted = {Path(n).name for n in read_pose_file(submission)}
+    overall = evals.get("all") or next(iter(evals.values()), None)
+    rows: dict[str, dict] = {}
+    for name in condition:
+        base = Path(name).name
+        if overall is None or base not in gt:
+            continue
+        dt, dR = overall["errors"][base]
+        d = details.get(base, {})
+        failed = base not in submitted or base in reported_failed
+        rows[name] = {"condition": condition[name], "localized": not failed, "submitted": base in submitted,
+                      "dt": dt, "dR": dR, "dt_scene": dt / size if size else None,
+                      "num_inliers": d.get("num_inliers"), "num_correspondences": d.get("num_correspondences"),
+                      "inlier_ratio": d.get("inlier_ratio"), "reason": d.get("reason"),
+                      "filled_from": d.get("filled_from")}
+    failed = [n for n, r in rows.items() if not r["localized"]]
+    ok = [r for r in rows.values() if r["localized"]]
+    out = {"submission": str(submission), "units": units, "scene_size": size, "scale": scale,
+           "thresholds": [tuple(t) for t in thresholds],
+           "thresholds_used": [tuple(t) for t in scaled_thresholds(thresholds, scale)],
+           "num_queries": len(rows), "num_localized": len(ok), "num_failed": len(failed), "failed": failed,
+           "median_t_localized": float(np.median([r["dt"] for r in ok])) if ok else float("nan"),
+           "median_R_localized": float(np.median([r["dR"] for r in ok])) if ok else float("nan"),
+           "evaluation": evals, "queries": rows}
+    if overall is not None:
+        out.update(recall=overall["recall"], median_t=overall["median_t"], median_R=overall["median_R"])
+    return out
+
+
+def score_table(scores: Mapping[str, dict]) -> str:
+    """Markdown table of :func:`score_submission` results, one row per method: queries, localized /
+    failed, recall in % at each threshold (the thresholds used: scaled for arbitrary units), median
+    errors over all queries (failures infinite)."""
+    first = next(iter(scores.values()))
+    unit = "m" if first["units"] == "metric" else "u"
+    heads = [f"{m:.3g} {unit}, {d:g} deg" for m, d in first["thresholds_used"]]
+    lines = ["| method | queries | localized / failed | " + " | ".join(heads)
+             + f" | median t ({unit}) | median R (deg) |", "|---" * (5 + len(heads)) + "|"]
+    for method, r in scores.items():
+        vals = " | ".join(f"{100 * v:.1f}" for v in r.get("recall", []))
+        lines.append(f"| {method} | {r['num_queries']} | {r['num_localized']} / {r['num_failed']} | {vals} | "
+                     f"{r.get('median_t', float('nan')):.3f} | {r.get('median_R', float('nan')):.2f} |")
+    return "\n".join(lines)
+
+
+def score(submission: str | Path, dataset: str | Path | None = None, ground_truth: str | Path | None = None,
+          queries: str | Path | Sequence[str | Path] | None = None, units: str = "auto",
+          thresholds: str | Sequence[tuple[float, float]] = "aachen", size: float | None = None,
+          report: str | Path | None = None) -> dict:
+    """Score a submission of an Aachen-layout ``dataset`` against its true query poses
+    (:func:`score_submission`). Defaults from ``dataset``: the true poses
+    ``ground_truth/query_poses.txt`` (:func:`posed_to_aachen`; else the rendered world's
+    ``queries/ground_truth_poses.txt``), the query lists, the units of ``conversion.json``
+    (``auto``; metric without one) and, for arbitrary units, the scene size of the db cameras of
+    the v1.1 model (:func:`scene_size`)."""
+    dataset = Path(dataset) if dataset is not None else None
+    if ground_truth is None:
+        if dataset is None:
+            raise LocalizationError("Scoring needs --ground-truth or --dataset")
+        ground_truth = next((dataset / p for p in (POSED_GROUND_TRUTH, "queries/ground_truth_poses.txt")
+                             if (dataset / p).is_file()), None)
+        if ground_truth is None:
+            raise LocalizationError(f"{dataset} has no true query poses ({POSED_GROUND_TRUTH} or "
+                                    "queries/ground_truth_poses.txt); pass --ground-truth")
+    if queries is None and dataset is not None and sorted(dataset.glob(QUERY_GLOB)):
+        queries = str(dataset / QUERY_GLOB)
+    q = localization.read_queries(queries) if queries is not None else None
+    if units == "auto":
+        facts = read_conversion(dataset) if dataset is not None else None
+        units = facts["units"] if facts else "metric"
+    if size is None and dataset is not None and (dataset / V11_MODEL).is_dir():
+        size = scene_size(localization.load_model(dataset / V11_MODEL))
+    if units == "arbitrary" and size is None:
+        raise LocalizationError(f"Arbitrary units need the scene size: --dataset with a {V11_MODEL}/ "
+                                "model, or --scene-size")
+    out = score_submission(submission, ground_truth, q, thresholds, units, size, report)
+    out["ground_truth"] = str(ground_truth)
+    return out
+
+
+# =============================================================================================
 # The aachen flow
 # =============================================================================================
 def localize(dataset: str | Path, outputs: str | Path, version: str = "auto", matcher: str = "sgformer",
@@ -312,15 +582,11 @@ def localize(dataset: str | Path, outputs: str | Path, version: str = "auto", ma
         query_pairs = find_query_pairs(dataset)
         if query_pairs is not None:
             logger.info("Query pairs: %s (found in the dataset folder).", query_pairs)
-    if query_pairs is not None:
-        m = re.search(r"pairs-query-(.+)\.txt$", Path(query_pairs).name)
-        tag = m.group(1) if m else Path(query_pairs).stem
-        tag += f"-top{num_loc}" if num_loc else ""
-    else:
-        tag = f"{retrieval_method}{num_retrieved}"
     setup = setup or matching_setup(matcher, "sgformer_aachen", weights, preset)
     label = re.sub(r"[^A-Za-z0-9@.+_-]+", "_", setup.label)
-    results_name = f"Aachen-v{version}_{label}_{tag}"
+    # {retrieval}: the retrieval with the counts used (localization.retrieval_tag), e.g. vlad25
+    # when --num-retrieved 50 meets 25 db images; the report's settings give both counts
+    results_name = f"Aachen-v{version}_{label}_{{retrieval}}"
     report = localization.localize(reference, image_dir, str(dataset / QUERY_GLOB), outputs, query_pairs,
                                    num_covis=num_covis, num_loc=num_loc, retrieval_method=retrieval_method,
                                    num_retrieved=num_retrieved, ransac_thresh=ransac_thresh,

@@ -26,6 +26,10 @@ JOBS = {
     "divergence": ("sgformer_hloc.pipelines.divergence", "attention-divergence indicators"),
     "aachen": ("sgformer_hloc.pipelines.aachen", "Aachen-Day-Night reference model + localization"),
     "localize": ("sgformer_hloc.pipelines.localize", "localize queries against a COLMAP model"),
+    "posed_to_aachen": ("sgformer_hloc.pipelines.posed_to_aachen",
+                        "a posed scene as an Aachen v1.1-layout dataset (true query poses aside)"),
+    "score_localization": ("sgformer_hloc.pipelines.score_localization",
+                           "score localization submissions against true poses"),
     "reconstruct": ("sgformer_hloc.pipelines.reconstruct", "SfM of a photo folder"),
     "train": ("sgformer_hloc.train.__main__", "train a model from a recipe"),
 }

@@ -341,3 +341,55 @@ def write_posed_scene(folder: str | Path, cameras: dict[str, tuple[np.ndarray, n
     if source is not None:
         hio.write_text_atomic(folder / "SOURCE.txt", source.rstrip() + "\n")
     return folder
+
+
+# =============================================================================================
+# Localization submissions
+# =============================================================================================
+def validate_submission(path: str | Path, query_names: list[str] | tuple[str, ...],
+                        allow_missing=()) -> int:
+    """Check an Aachen / visuallocalization.net submission: lines ``name qw qx qy qz tx ty tz``,
+    names are file names only, each listed query exactly once (except ``allow_missing``), no other
+    names, finite numbers, unit quaternions. Returns the number of lines; raises
+    :class:`SubmissionError` listing every problem."""
+    from .errors import SubmissionError
+
+    path = Path(path)
+    expected = {Path(n).name for n in query_names}
+    may_miss = {Path(n).name for n in allow_missing}
+    seen: dict[str, int] = {}
+    problems: list[str] = []
+    lines = path.read_text(encoding="utf-8").splitlines()
+    for lineno, line in enumerate(lines, 1):
+        parts = line.split()
+        if not parts:
+            problems.append(f"line {lineno}: empty line")
+            continue
+        if len(parts) != 8:
+            problems.append(f"line {lineno}: {len(parts)} fields, expected 8 (name qw qx qy qz tx ty tz)")
+            continue
+        name = parts[0]
+        if "/" in name or "\\" in name:
+            problems.append(f"line {lineno}: {name!r} is a path; write the file name only")
+        if name in seen:
+            problems.append(f"line {lineno}: {name} listed again (first on line {seen[name]})")
+        seen.setdefault(name, lineno)
+        if Path(name).name not in expected:
+            problems.append(f"line {lineno}: {name} is not a listed query")
+        try:
+            values = np.array([float(v) for v in parts[1:]])
+        except ValueError:
+            problems.append(f"line {lineno}: non-numeric pose values")
+            continue
+        if not np.all(np.isfinite(values)):
+            problems.append(f"line {lineno}: non-finite pose values")
+        elif abs(np.linalg.norm(values[:4]) - 1.0) > 1e-6:
+            problems.append(f"line {lineno}: quaternion norm {np.linalg.norm(values[:4]):.9f} != 1")
+    missing = sorted(expected - {Path(n).name for n in seen} - may_miss)
+    if missing:
+        problems.append(f"{len(missing)} listed queries have no line: {missing[:10]}"
+                        f"{' ...' if len(missing) > 10 else ''}")
+    if problems:
+        raise SubmissionError(f"{path} is not a valid submission ({len(problems)} problems):\n  "
+                              + "\n  ".join(problems[:30]))
+    return len(lines)

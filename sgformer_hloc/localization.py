@@ -5,59 +5,60 @@ Steps of :func:`localize` (``notes/hloc-interop.md`` sections 3.4-3.7 and 6):
 
 1. **Reference** (:func:`build_reference`). The model gives cameras and poses. Unless the
    ``features/matches`` of a model that was built from them are given (e.g. the output of
-   ``pipelines.reconstruct``), the model is re-triangulated with the chosen matcher: db pairs from
-   covisibility (top ``num_covis``, images without covisible partners get their nearest cameras; a
-   model without points uses poses only), dense matching (reference pass, conf
-   ``sgformer_aachen``: 8 px cells, at most 8192 keypoints per image), known-pose verification
-   writing **CALIBRATED** two-view geometries (pycolmap 4.2.1 skips UNDEFINED ones, hloc's trap)
-   and ``pycolmap.triangulate_points``. Outputs are reused on a rerun (dense matching resumes per
-   pair; triangulation is redone only when its inputs changed) unless ``overwrite``.
+   ``pipelines.reconstruct``), the model is re-triangulated with the chosen matcher: db pairs
+   (:func:`reference_pairs`: covisibility, top ``num_covis``, images without covisible partners
+   get their nearest cameras; a model without points uses poses only), dense matching (reference
+   pass, conf ``sgformer_aachen``: 8 px cells, at most 8192 keypoints per image), known-pose
+   verification writing **CALIBRATED** two-view geometries (pycolmap 4.2.1 skips UNDEFINED ones,
+   hloc's trap) and ``pycolmap.triangulate_points``. Outputs are reused on a rerun (dense
+   matching resumes per pair; triangulation is redone only when its inputs changed).
 2. **Query pairs** from a retrieval pairs file (:func:`read_query_pairs`, e.g. hloc's
    ``pairs-query-netvlad50.txt``; ``num_loc`` keeps the first k per query) or the built-in
-   retrieval (VLAD over RootSIFT, vocabulary learned on the db images; :mod:`sgformer_hloc.retrieval`).
-3. **Matching** of the query pairs (localization pass: db keypoints fixed, query keypoints not
-   quantized).
+   retrieval (VLAD over RootSIFT; :mod:`sgformer_hloc.retrieval`; ``num_retrieved`` capped by the
+   number of db images). Both are known before any matching: :func:`matching_plan` logs the pairs
+   to match and the time estimated from the first ones.
+3. **Matching** of the query pairs (localization pass: db keypoints fixed).
 4. **Pose** (:func:`localize_queries`): every query keypoint matched to a db keypoint with a 3D
    point is a 2D-3D correspondence; ``pycolmap.estimate_and_refine_absolute_pose`` (LO-RANSAC,
-   ``ransac_thresh`` 12 px, seeded with ``seed``) with the query's intrinsics from the
-   queries-with-intrinsics list (``name MODEL W H params...``, :func:`read_queries`). With
-   ``covisibility_clustering`` the retrieved db images are split into covisibility clusters
-   (:func:`covisibility_clusters`), each is tried, the pose with most inliers wins (hloc).
-5. **Outputs**: the submission file ``<name>.txt`` (``name qw qx qy qz tx ty tz``, world-to-camera,
-   file name only; checked by :func:`validate_submission`), ``<name>_report.json`` (settings,
-   counts, the failed queries and per-query details) and, with ground-truth poses (same format as
-   the submission), recall at ``thresholds`` (:func:`parse_thresholds`: default Aachen's
-   (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg); ``paper`` = (0.25, 2), (0.5, 5), (1, 10)) and
-   median errors, per condition (day / night, from the query list file names; :func:`evaluate`,
-   :func:`recall_table`).
+   ``ransac_thresh`` 12 px, seeded) with the query's intrinsics (:func:`read_queries`); with
+   ``covisibility_clustering`` each covisibility cluster of the retrieved images is tried, the
+   pose with most inliers wins (hloc). A query is **localized** only when its pose passes the
+   inlier rule (:func:`pose_support`: ``min_inliers``, ``min_inlier_ratio``).
+5. **Outputs**: the submission ``<name>.txt`` (``name qw qx qy qz tx ty tz``, world-to-camera,
+   file name only; :func:`~sgformer_hloc.datasets.validate_submission`), ``<name>_report.json``
+   (settings, the matching plan, counts, the failed queries, per-query details) and, with
+   ground-truth poses, recall at ``thresholds`` (:func:`parse_thresholds`) and median errors per
+   condition (:func:`evaluate`; the scorer of :func:`sgformer_hloc.aachen.score` builds on it).
 
-Failed queries (too few correspondences or no RANSAC model) are counted and listed in the log and
-the report. They are left out of the submission unless ``fill_failed``, which writes the pose of
-the best retrieved db image instead (:func:`fill_failed_poses`; hloc's behaviour without
-clustering; an Aachen submission must list every query).
-
-Moved here from ``pipelines/localize.py``, which keeps the job's ``main`` and ``cli``.
+Failed queries (too few correspondences, no RANSAC model, or a pose the rule refuses) are counted
+and listed in the log and the report, and left out of the submission unless ``fill_failed``,
+which writes the pose of the best retrieved db image (:func:`fill_failed_poses`; hloc's behaviour
+without clustering; an Aachen submission must list every query).
 """
 
 from __future__ import annotations
 
+import copy
 import glob
 import hashlib
 import json
 import logging
+import re
+import tempfile
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pycolmap
 
-from . import __version__, colmap, retrieval
+from . import __version__, colmap, dense, retrieval
 from . import io as hio
 from . import metrics as M
-from .errors import LocalizationError, SubmissionError
+from .datasets import validate_submission
+from .errors import LocalizationError
 from .matching import MatchingSetup, matches_fingerprint, matching_setup, run_dense
 from .progress import progress
 
@@ -67,6 +68,18 @@ THRESHOLD_SETS = {
     "aachen": ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0)),
     "paper": ((0.25, 2.0), (0.5, 5.0), (1.0, 10.0)),
 }
+
+#: The inlier rule (:func:`pose_support`; docs/localization_posed.md gives the measurements):
+#: at least this many PnP inliers (RANSAC returns a pose for any 4 correspondences). Wrong poses
+#: on hololens_room had 4-8 inliers (SIFT), 5-14 (ALIKED + LightGlue), 11-19 (SGFormer); right
+#: SIFT poses 33 or more on it, 213 or more on fox.
+MIN_INLIERS = 20
+#: ... and at least this share of the 2D-3D correspondences: right poses had 0.32 or more on the
+#: real scenes, wrong SIFT poses with 32 retrieved images 0.06-0.09; it guards dense matchers,
+#: whose hundreds of correspondences can hold 20 chance inliers.
+MIN_INLIER_RATIO = 0.1
+#: Pairs matched up front (scratch folder) to estimate the matching time (:func:`matching_plan`).
+ESTIMATE_PAIRS = 2
 
 
 # =============================================================================================
@@ -276,6 +289,44 @@ class Reference:
     info: dict
 
 
+def reference_pairs(rec: pycolmap.Reconstruction, reference_model: str | Path, outputs: Path,
+                    num_covis: int = 20, db_pairs: Path | None = None) -> tuple[Path, list[tuple[str, str]]]:
+    """The db pairs of the reference pass and their file: ``db_pairs`` (checked), else the top
+    ``num_covis`` covisible images per db image, or for a model without points the nearest
+    cameras (``pairs-db-covis<k>.txt`` / ``pairs-db-poses<k>.txt`` in ``outputs``)."""
+    outputs.mkdir(parents=True, exist_ok=True)
+    if db_pairs is None:
+        if rec.num_points3D() > 0:
+            pairs = retrieval.covisibility_pairs(rec, num_covis)
+            db_pairs = outputs / f"pairs-db-covis{num_covis}.txt"
+        else:
+            logger.info("The reference model has no 3D points: db pairs from camera poses.")
+            poses = retrieval.reconstruction_poses(rec)
+            pairs = retrieval.pairs_from_poses(poses, num_covis, rotation_threshold=90.0)
+            alone = sorted(set(poses) - {n for p in pairs for n in p})
+            if alone:  # no camera within 90 deg (scattered views): the nearest ones, any direction
+                logger.info("%d db images have no camera within 90 deg: paired with the %d nearest: %s",
+                            len(alone), num_covis, alone[:5])
+                pairs += retrieval.pairs_from_poses(poses, num_covis, alone, rotation_threshold=180.0)
+            pairs = hio.unique_pairs(pairs)
+            db_pairs = outputs / f"pairs-db-poses{num_covis}.txt"
+        if not pairs:
+            raise LocalizationError(f"No db pairs can be formed from {reference_model} "
+                                    f"({rec.num_reg_images()} registered images)")
+        hio.write_pairs(db_pairs, pairs)
+    else:
+        db_pairs = Path(db_pairs)
+        pairs = hio.unique_pairs(hio.parse_pairs(db_pairs))
+        check_pairs_in_model(pairs, rec, db_pairs)
+    return db_pairs, pairs
+
+
+def reference_files(outputs: Path, setup: MatchingSetup, db_pairs: Path) -> tuple[Path, Path]:
+    """The features and matches files of the reference pass (hloc's names)."""
+    return (outputs / f"feats_{setup.conf['output']}.h5",
+            outputs / f"{setup.conf['output']}_{Path(db_pairs).stem}.h5")
+
+
 def build_reference(reference_model: str | Path, image_dir: Path, outputs: Path,
                     setup: MatchingSetup, num_covis: int = 20, db_pairs: Path | None = None,
                     max_kps: int = 8192, verification_max_error: float = 4.0,
@@ -289,31 +340,14 @@ def build_reference(reference_model: str | Path, image_dir: Path, outputs: Path,
     t0 = time.perf_counter()
     reference_model = Path(reference_model)
     rec = load_model(reference_model)
-    outputs.mkdir(parents=True, exist_ok=True)
-    if db_pairs is None:
-        if rec.num_points3D() > 0:
-            pairs = retrieval.covisibility_pairs(rec, num_covis)
-            db_pairs = outputs / f"pairs-db-covis{num_covis}.txt"
-        else:
-            logger.info("The reference model has no 3D points: db pairs from camera poses.")
-            pairs = hio.unique_pairs(retrieval.pairs_from_poses(
-                retrieval.reconstruction_poses(rec), num_covis, rotation_threshold=90.0))
-            db_pairs = outputs / f"pairs-db-poses{num_covis}.txt"
-        if not pairs:
-            raise LocalizationError(f"No db pairs can be formed from {reference_model} "
-                                    f"({rec.num_reg_images()} registered images)")
-        hio.write_pairs(db_pairs, pairs)
-    else:
-        pairs = hio.unique_pairs(hio.parse_pairs(db_pairs))
-        check_pairs_in_model(pairs, rec, db_pairs)
+    db_pairs, pairs = reference_pairs(rec, reference_model, outputs, num_covis, db_pairs)
     unpaired = sorted(model_names(rec) - {n for p in pairs for n in p})
     if unpaired:
         raise LocalizationError(f"{len(unpaired)} registered images of {reference_model} are in no "
                                 f"db pair of {db_pairs}: {unpaired[:10]}")
     logger.info("Reference: %d registered images, %d db pairs (%s).", rec.num_reg_images(),
                 len(pairs), db_pairs.name)
-    features = outputs / f"feats_{setup.conf['output']}.h5"
-    matches = outputs / f"{setup.conf['output']}_{db_pairs.stem}.h5"
+    features, matches = reference_files(outputs, setup, db_pairs)
     if overwrite:  # start from scratch: the localization pass must never rebuild db keypoints
         remove_match_files(features, matches)
     run_dense(setup, db_pairs, image_dir, features=features, matches=matches, max_kps=max_kps)
@@ -390,20 +424,35 @@ def covisibility_clusters(rec: pycolmap.Reconstruction, db_names: Sequence[str])
     return sorted(groups.values(), key=lambda g: (-len(g), rank[g[0]]))
 
 
+def pose_support(num_inliers: int, num_correspondences: int, min_inliers: int = MIN_INLIERS,
+                 min_inlier_ratio: float = MIN_INLIER_RATIO) -> str | None:
+    """The inlier rule: None when a RANSAC pose with ``num_inliers`` PnP inliers among
+    ``num_correspondences`` 2D-3D correspondences is supported (at least ``min_inliers`` inliers
+    and an inlier ratio of at least ``min_inlier_ratio``), else why not. 0 and 0 turn it off."""
+    ratio = num_inliers / num_correspondences if num_correspondences else 0.0
+    why = ([f"{num_inliers} inliers < {min_inliers}"] if num_inliers < min_inliers else []) + \
+        ([f"inlier ratio {ratio:.2f} < {min_inlier_ratio:g}"] if ratio < min_inlier_ratio else [])
+    return (f"unsupported pose: {num_inliers} inliers of {num_correspondences} correspondences "
+            f"({'; '.join(why)})") if why else None
+
+
 def localize_queries(rec: pycolmap.Reconstruction, queries: Queries, retrieved: Mapping[str, list[str]],
                      features: Path, matches: Path, ransac_thresh: float = 12.0,
                      covisibility_clustering: bool = False, seed: int = 0,
-                     refinement: dict | None = None) -> dict[str, dict]:
+                     refinement: dict | None = None, min_inliers: int = MIN_INLIERS,
+                     min_inlier_ratio: float = MIN_INLIER_RATIO) -> dict[str, dict]:
     """Pose of every query (in the query-list order). Result per query: ``success``,
-    ``cam_from_world`` (Rigid3d or None), ``num_inliers``, ``num_correspondences``, ``db`` (the
-    retrieved images), ``reason`` for failures."""
+    ``cam_from_world`` (Rigid3d or None), ``num_inliers``, ``num_correspondences``, ``inlier_ratio``,
+    ``db`` (the retrieved images), ``reason`` for failures. A pose the inlier rule refuses
+    (:func:`pose_support`) is a failure, ``rejected``, kept as ``rejected_cam_from_world``."""
     estimation = {"ransac": {"max_error": float(ransac_thresh), "random_seed": int(seed)}}
     results: dict[str, dict] = {}
     for name in progress(queries.names, desc="localization", unit="query"):
         camera = queries.cameras[name]
         dbs = list(retrieved.get(name, []))
         entry: dict[str, Any] = {"success": False, "cam_from_world": None, "num_inliers": 0,
-                                 "num_correspondences": 0, "db": dbs, "condition": queries.condition[name]}
+                                 "num_correspondences": 0, "inlier_ratio": 0.0, "rejected": False,
+                                 "db": dbs, "condition": queries.condition[name]}
         if not dbs:
             entry["reason"] = "no retrieved db image"
             results[name] = entry
@@ -423,11 +472,15 @@ def localize_queries(rec: pycolmap.Reconstruction, queries: Queries, retrieved: 
                                f"only {entry['num_correspondences']} 2D-3D correspondences")
         else:
             ret, group, n = best
-            entry.update(success=True, cam_from_world=ret["cam_from_world"],
-                         num_inliers=int(ret["num_inliers"]), num_correspondences=n)
+            inliers = int(ret["num_inliers"])
+            entry.update(num_inliers=inliers, num_correspondences=n, inlier_ratio=inliers / n if n else 0.0)
+            why = pose_support(inliers, n, min_inliers, min_inlier_ratio)
+            if why is None:
+                entry.update(success=True, cam_from_world=ret["cam_from_world"])
+            else:
+                entry.update(rejected=True, rejected_cam_from_world=ret["cam_from_world"], reason=why)
             if covisibility_clustering:
-                entry["cluster"] = group
-                entry["num_clusters"] = len(groups)
+                entry.update(cluster=group, num_clusters=len(groups))
         results[name] = entry
     return results
 
@@ -451,53 +504,6 @@ def fill_failed_poses(results: dict[str, dict], rec: pycolmap.Reconstruction) ->
 # =============================================================================================
 # Submission and evaluation
 # =============================================================================================
-def validate_submission(path: str | Path, query_names: Sequence[str],
-                        allow_missing: Iterable[str] = ()) -> int:
-    """Check an Aachen / visuallocalization.net submission: lines ``name qw qx qy qz tx ty tz``,
-    names are file names only, each listed query exactly once (except ``allow_missing``), no other
-    names, finite numbers, unit quaternions. Returns the number of lines; raises
-    :class:`SubmissionError` listing every problem."""
-    path = Path(path)
-    expected = {Path(n).name for n in query_names}
-    may_miss = {Path(n).name for n in allow_missing}
-    seen: dict[str, int] = {}
-    problems: list[str] = []
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for lineno, line in enumerate(lines, 1):
-        parts = line.split()
-        if not parts:
-            problems.append(f"line {lineno}: empty line")
-            continue
-        if len(parts) != 8:
-            problems.append(f"line {lineno}: {len(parts)} fields, expected 8 (name qw qx qy qz tx ty tz)")
-            continue
-        name = parts[0]
-        if "/" in name or "\\" in name:
-            problems.append(f"line {lineno}: {name!r} is a path; write the file name only")
-        if name in seen:
-            problems.append(f"line {lineno}: {name} listed again (first on line {seen[name]})")
-        seen.setdefault(name, lineno)
-        if Path(name).name not in expected:
-            problems.append(f"line {lineno}: {name} is not a listed query")
-        try:
-            values = np.array([float(v) for v in parts[1:]])
-        except ValueError:
-            problems.append(f"line {lineno}: non-numeric pose values")
-            continue
-        if not np.all(np.isfinite(values)):
-            problems.append(f"line {lineno}: non-finite pose values")
-        elif abs(np.linalg.norm(values[:4]) - 1.0) > 1e-6:
-            problems.append(f"line {lineno}: quaternion norm {np.linalg.norm(values[:4]):.9f} != 1")
-    missing = sorted(expected - {Path(n).name for n in seen} - may_miss)
-    if missing:
-        problems.append(f"{len(missing)} listed queries have no line: {missing[:10]}"
-                        f"{' ...' if len(missing) > 10 else ''}")
-    if problems:
-        raise SubmissionError(f"{path} is not a valid submission ({len(problems)} problems):\n  "
-                              + "\n  ".join(problems[:30]))
-    return len(lines)
-
-
 def parse_thresholds(text: str | Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
     """``aachen`` | ``paper`` | ``"0.25,2 0.5,5 5,10"`` -> ((m, deg), ...)."""
     if not isinstance(text, str):
@@ -513,26 +519,35 @@ def parse_thresholds(text: str | Sequence[tuple[float, float]]) -> tuple[tuple[f
     return out  # type: ignore[return-value]
 
 
-def evaluate(submission: Path, ground_truth: Path | Mapping[str, np.ndarray], queries: Queries,
-             thresholds: Sequence[tuple[float, float]]) -> dict:
+def query_conditions(queries: Queries | Mapping[str, str] | Sequence[str]) -> dict[str, str]:
+    """{name: condition} of :class:`Queries`, of a mapping, or of names (condition ``all``)."""
+    if isinstance(queries, Queries):
+        return {n: queries.condition[n] for n in queries.names}
+    return dict(queries) if isinstance(queries, Mapping) else {n: "all" for n in queries}
+
+
+def evaluate(submission: Path, ground_truth: Path | Mapping[str, np.ndarray],
+             queries: Queries | Mapping[str, str] | Sequence[str],
+             thresholds: Sequence[tuple[float, float]], scale: float = 1.0) -> dict:
     """Recall and median errors of a submission file against ground-truth poses, per condition and
-    overall; queries missing from the submission count as failures."""
+    overall; queries missing from the submission count as failures. ``queries``: a
+    :class:`Queries`, ``{name: condition}`` or names (one condition, ``all``). ``scale``
+    multiplies the position thresholds (arbitrary units, :func:`sgformer_hloc.aachen.score`)."""
     estimates = M.read_pose_file(submission)
     gt = M.read_pose_file(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
     gt_base = {Path(n).name: T for n, T in gt.items()}
-    without = [n for n in queries.names if Path(n).name not in gt_base]
+    condition = query_conditions(queries)
+    without = [n for n in condition if Path(n).name not in gt_base]
     if without:
-        logger.warning("%d queries have no ground-truth pose and are not evaluated: %s", len(without),
-                       without[:5])
+        logger.warning("%d queries have no ground-truth pose, not evaluated: %s", len(without), without[:5])
+    used = tuple((float(m) * scale, float(d)) for m, d in thresholds)
     out: dict[str, dict] = {}
-    conditions = list(dict.fromkeys(queries.condition[n] for n in queries.names))
+    conditions = list(dict.fromkeys(condition.values()))
     for cond in conditions + (["all"] if len(conditions) > 1 else []):
-        names = [n for n in queries.names if (cond == "all" or queries.condition[n] == cond)
-                 and Path(n).name in gt_base]
+        names = [n for n, c in condition.items() if (cond == "all" or c == cond) and Path(n).name in gt_base]
         if not names:
             continue
-        r = M.localization_recall(estimates, {Path(n).name: gt_base[Path(n).name] for n in names},
-                                  thresholds)
+        r = M.localization_recall(estimates, {Path(n).name: gt_base[Path(n).name] for n in names}, used)
         r["errors"] = {k: [float(v) for v in e] for k, e in r["errors"].items()}
         out[cond] = r
     return out
@@ -552,6 +567,79 @@ def recall_table(evals: Mapping[str, Mapping[str, dict]], thresholds: Sequence[t
 
 
 # =============================================================================================
+# Settings, plan and time estimate
+# =============================================================================================
+def retrieval_tag(query_pairs: str | Path | None, num_loc: int | None, method: str, k: int) -> str:
+    """The retrieval part of a submission's name, with the counts actually used: a pairs file's
+    ``pairs-query-<tag>.txt`` (``-top<n>`` with ``num_loc``, n = the most db images a query kept),
+    else the built-in ``<method><k>`` (k = ``num_retrieved`` capped by the database size)."""
+    if query_pairs is not None:
+        m = re.search(r"pairs-query-(.+)\.txt$", Path(query_pairs).name)
+        tag = m.group(1) if m else Path(query_pairs).stem
+        return tag + (f"-top{num_loc}" if num_loc else "")
+    return f"{method}{k}"
+
+
+def used_setup(setup: MatchingSetup) -> MatchingSetup:
+    """``setup`` with the SGFormer model settings (``match_threshold`` ...) blanked for a matcher
+    that does not use them (SIFT, the sparse baselines; their own are in ``setup.info``), so the
+    log and report do not show the SGFormer conf's 0.2. Matches files are unaffected (their
+    fingerprint holds the hook's provenance)."""
+    if setup.hook is None or setup.name == "sgformer":
+        return setup
+    conf = copy.deepcopy(setup.conf)
+    conf["model"] = {**conf["model"], "weights": None, "preset": None, "match_threshold": None,
+                     "max_num_matches": None}
+    return replace(setup, conf=conf)
+
+
+def pending_pairs(pairs: Sequence[tuple[str, str]], matches: Path, overwrite: bool = False
+                  ) -> list[tuple[str, str]]:
+    """The pairs that a run will match: those not in ``matches`` yet (all with ``overwrite``)."""
+    if overwrite or not Path(matches).is_file():
+        return list(pairs)
+    with hio.open_h5(matches, "r") as fd:
+        return [p for p in pairs if not hio.has_pair(fd, *p)]
+
+
+def matching_plan(setup: MatchingSetup, image_dir: Path, db_pending: Sequence[tuple[str, str]],
+                  query_pending: Sequence[tuple[str, str]], num_db: int, num_query: int,
+                  estimate: bool = True) -> dict:
+    """Log the pairs a run will match (db pairs of the reference pass, query pairs of the
+    localization pass, those already matched) and, with ``estimate`` and more than
+    ``4 * ESTIMATE_PAIRS`` to match, the matching time estimated from the first ``ESTIMATE_PAIRS``
+    pending pairs, matched in a scratch folder (the model build not counted; SIFT and the sparse
+    baselines cache detections per image, so their full runs are faster than estimated). The dense
+    passes then log their progress lines (rate and ETA)."""
+    todo = len(db_pending) + len(query_pending)
+    plan = {"db_pairs": num_db, "query_pairs": num_query, "pairs_to_match": todo,
+            "pairs_reused": num_db + num_query - todo, "seconds_per_pair": None, "estimated_matching_s": None}
+    logger.info("Matching plan (%s): %d db pairs (reference pass) + %d query pairs (localization pass); "
+                "%d pairs to match, %d already matched.", setup.label, num_db, num_query, todo,
+                plan["pairs_reused"])
+    first = (list(db_pending) + list(query_pending))[:ESTIMATE_PAIRS]
+    if not estimate or todo <= 4 * ESTIMATE_PAIRS:
+        return plan
+    disabled = logging.root.manager.disable  # the scratch run's own log lines would mislead
+    with tempfile.TemporaryDirectory(prefix="sgformer-estimate-") as tmp:
+        hio.write_pairs(Path(tmp) / "pairs.txt", first)
+        try:
+            logging.disable(logging.INFO)
+            run_dense(setup, Path(tmp) / "pairs.txt", image_dir, features=Path(tmp) / "f.h5",
+                      matches=Path(tmp) / "m.h5", num_workers=0)
+        finally:
+            logging.disable(disabled)
+    stats = dense.last_stats
+    if stats is not None and stats.pairs_matched:
+        per_pair = stats.loop / stats.pairs_matched
+        plan.update(seconds_per_pair=per_pair, estimated_matching_s=per_pair * todo)
+        logger.info("Estimated matching time: about %.1f min for %d pairs (%.2f s/pair on the first %d "
+                    "pairs; the dense matching progress lines give the running ETA).",
+                    per_pair * todo / 60, todo, per_pair, len(first))
+    return plan
+
+
+# =============================================================================================
 # The localize flow
 # =============================================================================================
 def localize(reference: str | Path, image_dir: str | Path, queries: str | Path | Sequence[str | Path],
@@ -564,11 +652,15 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
              fill_failed: bool = False, ground_truth: str | Path | Mapping | None = None,
              thresholds: str | Sequence[tuple[float, float]] = "aachen", seed: int = 0,
              results_name: str | None = None, overwrite: bool = False, match_threshold: float | None = None,
-             two_view_tracks: bool = True, setup: MatchingSetup | None = None) -> dict:
+             two_view_tracks: bool = True, setup: MatchingSetup | None = None,
+             min_inliers: int = MIN_INLIERS, min_inlier_ratio: float = MIN_INLIER_RATIO,
+             estimate: bool = True) -> dict:
     """Localize the queries against the reference model (the steps are in the module docstring);
     returns the report dict (also written as ``<results_name>_report.json`` next to the
-    submission ``<results_name>.txt``). ``setup`` (a :func:`~sgformer_hloc.matching.matching_setup`)
-    replaces ``matcher``, ``weights``, ``preset``, ``conf_name`` and ``match_threshold``."""
+    submission ``<results_name>.txt``; ``{retrieval}`` in ``results_name`` becomes
+    :func:`retrieval_tag`). ``setup`` (:func:`~sgformer_hloc.matching.matching_setup`) replaces
+    ``matcher``, ``weights``, ``preset``, ``conf_name`` and ``match_threshold``; ``min_inliers``,
+    ``min_inlier_ratio``: :func:`pose_support`; ``estimate``: :func:`matching_plan`."""
     t_start = time.perf_counter()
     image_dir, outputs = Path(image_dir), Path(outputs)
     if not image_dir.is_dir():
@@ -576,7 +668,7 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
     thresholds = parse_thresholds(thresholds)
     q = read_queries(queries)
     check_query_images(q, image_dir)
-    setup = setup or matching_setup(matcher, conf_name, weights, preset, match_threshold)
+    setup = used_setup(setup or matching_setup(matcher, conf_name, weights, preset, match_threshold))
     outputs.mkdir(parents=True, exist_ok=True)
 
     # inputs first: fail before any matching
@@ -591,32 +683,31 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
     if (features is None) != (matches is None):
         raise LocalizationError("--features and --matches go together (the files the reference "
                                 "model was built from)")
-
-    # 1. reference model
     if features is not None:
-        rec = input_model
         features, matches = Path(features), Path(matches)
         for p in (features, matches):
             if not p.is_file():
                 raise LocalizationError(f"Reference file not found: {p}")
-        ref = Reference(rec, Path(reference), features, matches, None,
-                        {"num_reg_images": rec.num_reg_images(), "num_points3D": rec.num_points3D(),
-                         "given": True})
-        if rec.num_points3D() == 0:
+        if input_model.num_points3D() == 0:
             raise LocalizationError(f"The reference model {reference} has no 3D points to localize "
                                     "against")
+        db_pairs_list: list[tuple[str, str]] = []
     else:
-        ref = build_reference(reference, image_dir, outputs, setup, num_covis,
-                              Path(db_pairs) if db_pairs else None,
-                              two_view_tracks=two_view_tracks, overwrite=overwrite)
-    rec = ref.model
-    db_names = sorted(model_names(rec))
+        db_pairs, db_pairs_list = reference_pairs(input_model, reference, outputs, num_covis,
+                                                  Path(db_pairs) if db_pairs else None)
+        features, matches = reference_files(outputs, setup, db_pairs)
+    db_names = sorted(model_names(input_model))  # triangulation keeps the registered images
 
-    # 2. query pairs
+    # query pairs (before any matching: the plan counts them)
     if retrieved is not None:
         pair_source = str(query_pairs)
+        k = max(len(v) for v in retrieved.values())
+        tag = retrieval_tag(query_pairs, k if num_loc else None, retrieval_method, k)
     else:
         k = min(num_retrieved, len(db_names))
+        if k < num_retrieved:
+            logger.info("Built-in retrieval: top %d (--num-retrieved %d capped by the %d db images).",
+                        k, num_retrieved, len(db_names))
         pairs = retrieval.retrieve(image_dir, q.names, db_names, k,
                                    descriptors=outputs / f"global-{retrieval_method}.h5",
                                    method=retrieval_method, seed=seed, overwrite=overwrite)
@@ -624,29 +715,47 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
         for a, b in pairs:
             retrieved.setdefault(a, []).append(b)
         pair_source = f"built-in retrieval ({retrieval_method}, top {k})"
+        tag = retrieval_tag(None, None, retrieval_method, k)
     loc_pairs_path = outputs / f"pairs-query-{setup.conf['output']}.txt"
     loc_pairs = [(a, b) for a in q.names for b in retrieved.get(a, [])]
     if not loc_pairs:
         raise LocalizationError(f"No query pairs ({pair_source})")
     hio.write_pairs(loc_pairs_path, loc_pairs)
     logger.info("Query pairs: %d (%d queries) from %s.", len(loc_pairs), len(retrieved), pair_source)
+    plan = matching_plan(setup, image_dir, pending_pairs(db_pairs_list, matches, overwrite),
+                         pending_pairs(loc_pairs, matches, overwrite and bool(db_pairs_list)),
+                         len(db_pairs_list), len(loc_pairs), estimate)
 
+    t_match = time.perf_counter()  # 1. reference model
+    if db_pairs_list:
+        ref = build_reference(reference, image_dir, outputs, setup, num_covis, db_pairs,
+                              two_view_tracks=two_view_tracks, overwrite=overwrite)
+    else:
+        ref = Reference(input_model, Path(reference), features, matches, None,
+                        {"num_reg_images": input_model.num_reg_images(),
+                         "num_points3D": input_model.num_points3D(), "given": True})
+    rec = ref.model
     # 3. matching (localization pass) and 4. poses
     run_dense(setup, loc_pairs_path, image_dir, features=ref.features, matches=ref.matches,
               max_kps=None)  # never overwrite here: it would rebuild the db keypoints
+    plan["reference_and_matching_s"] = time.perf_counter() - t_match
     results = localize_queries(rec, q, retrieved, ref.features, ref.matches, ransac_thresh,
-                               covisibility_clustering, seed)
+                               covisibility_clustering, seed, min_inliers=min_inliers,
+                               min_inlier_ratio=min_inlier_ratio)
     failed = [n for n, r in results.items() if not r["success"]]
+    rejected = [n for n in failed if results[n]["rejected"]]
     filled = fill_failed_poses(results, rec) if fill_failed else []
     n_ok = len(results) - len(failed)
-    logger.info("Localized %d / %d queries (%d failed%s).", n_ok, len(results), len(failed),
-                f", {len(filled)} filled with the best retrieved db pose" if fill_failed else "")
+    logger.info("Localized %d / %d queries (%d failed: %d without a pose, %d with an unsupported pose "
+                "(< %d inliers or inlier ratio < %g)%s).", n_ok, len(results), len(failed),
+                len(failed) - len(rejected), len(rejected), min_inliers, min_inlier_ratio,
+                f"; {len(filled)} filled with the best retrieved db pose" if fill_failed else "")
     for name in failed:
         logger.info("  failed: %s (%s)%s", name, results[name].get("reason", ""),
                     f" -> filled from {results[name]['filled_from']}" if name in filled else "")
 
     # 5. submission, validation, evaluation, report
-    results_name = results_name or f"results_{setup.conf['output']}"
+    results_name = (results_name or f"results_{setup.conf['output']}").replace("{retrieval}", tag)
     submission = outputs / f"{results_name}.txt"
     poses = {n: r["cam_from_world"] for n, r in results.items() if r["cam_from_world"] is not None}
     colmap.write_poses(poses, submission)
@@ -662,18 +771,23 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
                         ", ".join(f"{100 * v:.1f}% @ ({m:g} m, {d:g} deg)"
                                   for v, (m, d) in zip(r["recall"], thresholds)),
                         r["median_t"], r["median_R"])
+    own = {"name": setup.conf["model"]["name"], **getattr(setup.hook, "provenance", {})}  # SIFT, baselines
+    conf = setup.conf if setup.hook is None or setup.name == "sgformer" else {**setup.conf, "model": own}
     report = {
         "job": "localize", "version": __version__, "matcher": setup.label,
         "settings": {"reference": str(reference), "image_dir": str(image_dir),
                      "queries": [str(p) for p in dict.fromkeys(q.source.values())],
-                     "query_pairs": pair_source, "num_loc": num_loc, "ransac_thresh": ransac_thresh,
+                     "query_pairs": pair_source, "num_loc": num_loc,
+                     "num_retrieved": None if query_pairs is not None else num_retrieved,
+                     "num_retrieved_used": k, "retrieval_tag": tag, "ransac_thresh": ransac_thresh,
+                     "min_inliers": min_inliers, "min_inlier_ratio": min_inlier_ratio,
                      "covisibility_clustering": covisibility_clustering, "fill_failed": fill_failed,
-                     "seed": seed, "conf": setup.conf, "thresholds": thresholds, **setup.info},
+                     "seed": seed, "conf": conf, "thresholds": thresholds, **setup.info},
         "reference": ref.info, "reference_model": str(ref.model_dir),
         "reference_features": str(ref.features), "reference_matches": str(ref.matches),
-        "query_pairs_file": str(loc_pairs_path), "num_queries": len(results), "num_localized": n_ok,
-        "num_failed": len(failed), "failed": failed, "filled": filled,
-        "submission": str(submission), "submission_lines": num_lines,
+        "query_pairs_file": str(loc_pairs_path), "matching_plan": plan, "num_queries": len(results),
+        "num_localized": n_ok, "num_failed": len(failed), "num_rejected": len(rejected), "failed": failed,
+        "rejected": rejected, "filled": filled, "submission": str(submission), "submission_lines": num_lines,
         "evaluation": evals, "seconds": time.perf_counter() - t_start,
         "queries": {n: {k: v for k, v in r.items()} for n, r in results.items()},
     }
