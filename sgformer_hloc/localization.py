@@ -38,7 +38,6 @@ without clustering; an Aachen submission must list every query).
 
 from __future__ import annotations
 
-import copy
 import glob
 import hashlib
 import json
@@ -47,7 +46,7 @@ import re
 import tempfile
 import time
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -580,19 +579,6 @@ def retrieval_tag(query_pairs: str | Path | None, num_loc: int | None, method: s
     return f"{method}{k}"
 
 
-def used_setup(setup: MatchingSetup) -> MatchingSetup:
-    """``setup`` with the SGFormer model settings (``match_threshold`` ...) blanked for a matcher
-    that does not use them (SIFT, the sparse baselines; their own are in ``setup.info``), so the
-    log and report do not show the SGFormer conf's 0.2. Matches files are unaffected (their
-    fingerprint holds the hook's provenance)."""
-    if setup.hook is None or setup.name == "sgformer":
-        return setup
-    conf = copy.deepcopy(setup.conf)
-    conf["model"] = {**conf["model"], "weights": None, "preset": None, "match_threshold": None,
-                     "max_num_matches": None}
-    return replace(setup, conf=conf)
-
-
 def pending_pairs(pairs: Sequence[tuple[str, str]], matches: Path, overwrite: bool = False
                   ) -> list[tuple[str, str]]:
     """The pairs that a run will match: those not in ``matches`` yet (all with ``overwrite``)."""
@@ -668,7 +654,7 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
     thresholds = parse_thresholds(thresholds)
     q = read_queries(queries)
     check_query_images(q, image_dir)
-    setup = used_setup(setup or matching_setup(matcher, conf_name, weights, preset, match_threshold))
+    setup = setup or matching_setup(matcher, conf_name, weights, preset, match_threshold)
     outputs.mkdir(parents=True, exist_ok=True)
 
     # inputs first: fail before any matching

@@ -134,6 +134,12 @@ def missing_demo_weights_message(path: Path | None = None) -> str:
             "initialised weights (meaningless matches; for testing the pipeline only).")
 
 
+#: the SGFormer settings of a conf blanked for a matcher that does not use them (SIFT, the sparse
+#: baselines, whose own settings are in ``MatchingSetup.info``): logs and reports then do not show
+#: the SGFormer conf's 0.2 (the files' fingerprint holds the hook's provenance either way)
+NO_SGFORMER_MODEL = {"weights": None, "preset": None, "match_threshold": None, "max_num_matches": None}
+
+
 def matching_setup(matcher: str = "sgformer", conf_name: str = "sgformer_aachen",
                    weights: str | Path | None = "demo", preset: str | None = None,
                    match_threshold: float | None = None, rotation_tta: bool = False,
@@ -153,7 +159,7 @@ def matching_setup(matcher: str = "sgformer", conf_name: str = "sgformer_aachen"
     if matcher == "sift":
         conf["output"] = conf["output"].replace("sgformer", "sift")
         conf["max_error"], conf["cell_size"] = 0.5, 0.5
-        conf["model"] = {**conf["model"], "name": "sift", "weights": None}
+        conf["model"] = {**conf["model"], **NO_SGFORMER_MODEL, "name": "sift"}
         return MatchingSetup("sift", "sift", conf, SiftHook(), {"matcher": "sift-opencv"})
     if matcher in matchers.BASELINES:
         try:
@@ -164,7 +170,7 @@ def matching_setup(matcher: str = "sgformer", conf_name: str = "sgformer_aachen"
         conf["max_error"], conf["cell_size"] = 0.5, 0.5  # detector keypoints, kept as detected
         conf["preprocessing"]["grayscale"] = matcher.startswith("xfeat")  # DISK / ALIKED look at colour
         conf["preprocessing"]["dfactor"] = 8
-        conf["model"] = {**conf["model"], "name": matcher, "weights": None}
+        conf["model"] = {**conf["model"], **NO_SGFORMER_MODEL, "name": matcher}
         return MatchingSetup(matcher, matcher, conf, hook, dict(hook.provenance))
     if weights in (None, "") and preset is None:
         weights = "demo"
