@@ -3,7 +3,8 @@
 ::
 
     python -m pipelines.reconstruct --images DIR --outputs OUT [--matcher sgformer|sift|aliked_lg|...]
-        [--pairs auto|exhaustive|sequential|retrieval] [--reference MODEL_OR_PAR.txt]
+        [--pairs auto|exhaustive|sequential|retrieval] [--mapper incremental|global]
+        [--reference MODEL_OR_PAR.txt_OR_POSED_cameras.txt]
 
 Steps:
 
@@ -23,15 +24,22 @@ Steps:
    trees of the view graph, inlier-weighted, then rotation averaging), and the pairs that disagree
    with the consensus by more than 20 deg are dropped before mapping. Without EXIF, the focal length
    for these rotations is the median of a first mapping's (>= 3 images). Planar pairs are not judged.
-4. **Mapping**: ``pycolmap.incremental_mapping`` with ``num_threads=1`` and the seed everywhere
-   (mapper, triangulator), so the same input gives the same model. If the largest model misses
-   images, mapping is retried from other initial pairs (the verified pairs with most inliers, up to
-   ``--max-attempts``; a retry grows one model from its pair) and the largest model (registered
-   images, then points) is kept; the summary says how many attempts it took. Two-view tracks
+4. **Mapping** (``--mapper incremental``, default): ``pycolmap.incremental_mapping`` with
+   ``num_threads=1`` and the seed everywhere (mapper, triangulator), so the same input gives the
+   same model. If the largest model misses images, mapping is retried from other initial pairs
+   (the verified pairs with most inliers, up to ``--max-attempts``; a retry grows one model from
+   its pair) and the largest model (registered images, then points) is kept; the summary says how
+   many attempts it took; when no pair can start a model, the error says which of COLMAP's
+   initial-pair tests the best pairs fail (:func:`initial_pair_test`). Two-view tracks
    (COLMAP ignores them by default) are kept for dense matches, whose keypoints are per pair (a
    point of image B matched in A-B and in B-C rarely lands in one 1 px cell, so most true points
    are two-view tracks: temple, 11 -> 14 of 16 views registered), and for any set under 10 images,
    without which a small set's initial pair has too few points and COLMAP discards it.
+   ``--mapper global``: pycolmap's global SfM (GLOMAP, ``pycolmap.global_mapping``: rotation
+   averaging, track establishment, global positioning, bundle adjustment, retriangulation) on the
+   same database: same matches, verified geometries and pair filter, then the same fold check;
+   CPU solvers, ``num_threads`` and the seed everywhere, so the same input gives the same model
+   (:func:`global_mapping`; docs/sfm_mappers.md compares the two).
 4b. **Fold check** (no reference needed): for each registered camera, the inlier mass of its
    verified pairs (filtered or not) whose two-view rotation agrees with the model, against the most
    that any one other orientation of that camera gets (the orientations its pairs imply); a camera
@@ -39,11 +47,17 @@ Steps:
    fold (log warning, ``summary.json`` ``fold_check``). The wrong pairs of a symmetric scene each
    imply a different orientation, so they outvote a right camera only together, which this rule
    does not let them do.
+4c. **Model check**: a result is a model only with >= :data:`MIN_REG_IMAGES` registered images
+   and >= :data:`MIN_MULTIVIEW_POINTS` points seen in three or more images (two unrelated images
+   always give a relative pose and two-view points); else the job fails with "no reliable model:
+   ..." naming the test and its numbers (``summary.json`` ``model_check``, ``summary.md``).
 5. **Outputs** in OUT: the model (``cameras/images/points3D/frames/rigs.bin``), ``database.db``,
    ``summary.json`` and ``summary.md`` (registered images, points, mean track length, mean
-   reprojection error, attempts, timings), ``model_top.png`` (points and cameras seen from above:
-   "up" is the cameras' mean up vector). With ``--reference`` (a COLMAP model folder or a
-   Middlebury ``*_par.txt``: ``name k11..k33 r11..r33 t1 t2 t3``, P = K [R t]) the model is
+   reprojection error, attempts, the wall time of each phase: matching, verification, pair
+   filter, mapping, checks), ``model_top.png`` (points and cameras seen from above:
+   "up" is the cameras' mean up vector). With ``--reference`` (a COLMAP model folder, a
+   Middlebury ``*_par.txt``: ``name k11..k33 r11..r33 t1 t2 t3``, P = K [R t], or a posed scene's
+   ``cameras.txt``: ``name fx fy cx cy r11..r33 t1 t2 t3``, or its folder) the model is
    aligned to the reference camera centres by a similarity (robust, then refined on the inliers)
    and the camera-centre and rotation errors are reported.
 
@@ -71,10 +85,11 @@ import numpy as np
 
 import sgformer_hloc  # before pycolmap: the package binds the zlib users first (its __init__)
 import pycolmap
-from sgformer_hloc import colmap, jobs, localization, matching, retrieval, viewgraph, viz
+from sgformer_hloc import colmap, datasets, jobs, localization, matching, retrieval, viewgraph, viz
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
-from sgformer_hloc.errors import LocalizationError
+from sgformer_hloc.errors import DatasetError, LocalizationError
+from sgformer_hloc.images import RESIZE_MAX_HELP, parse_resize_max
 
 logger = logging.getLogger("sgformer_hloc.pipelines.reconstruct")
 
@@ -133,15 +148,36 @@ def make_pairs(names: Sequence[str], strategy: str, image_dir: Path, outputs: Pa
 # =============================================================================================
 # Reference cameras and alignment
 # =============================================================================================
+def _is_posed_cameras(path: Path) -> bool:
+    """Whether ``path`` is a posed scene's ``cameras.txt`` (:mod:`sgformer_hloc.datasets`: 17
+    fields a line, ``#`` comments), not a Middlebury ``*_par.txt`` (22 fields)."""
+    for raw in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        line = raw.strip()
+        if line.startswith("#"):
+            return "fx fy cx cy" in line
+        if line:
+            return len(line.split()) == 17
+    return False
+
+
 def read_reference_cameras(path: Path) -> dict[str, np.ndarray]:
-    """{name: 3x4 world-to-camera} from a COLMAP model folder or a Middlebury ``*_par.txt``
-    (``name k11..k33 r11..r33 t1 t2 t3``; an optional first line with the count)."""
+    """{name: 3x4 world-to-camera} from a COLMAP model folder, a Middlebury ``*_par.txt``
+    (``name k11..k33 r11..r33 t1 t2 t3``; an optional first line with the count), or a posed
+    scene's ``cameras.txt`` (``name fx fy cx cy r11..r33 t1 t2 t3``, :func:`datasets.read_posed_cameras`)
+    or the posed scene's folder."""
     path = Path(path)
+    if path.is_dir() and datasets.is_posed_scene(path):
+        path = path / datasets.POSED_CAMERAS
     if path.is_dir():
         rec = localization.load_model(path, "reference model")
         return retrieval.reconstruction_poses(rec)
     if not path.is_file():
         raise ReconstructionError(f"Reference cameras not found: {path}")
+    if _is_posed_cameras(path):
+        try:
+            return {n: T[:3, :4] for n, (_, T) in datasets.read_posed_cameras(path).items()}
+        except DatasetError as err:
+            raise ReconstructionError(str(err)) from None
     out: dict[str, np.ndarray] = {}
     bad = []
     for lineno, raw in enumerate(path.read_text().splitlines(), 1):
@@ -264,15 +300,34 @@ def camera_errors(rec: pycolmap.Reconstruction, reference: Mapping[str, np.ndarr
 # Database, verification, mapping
 # =============================================================================================
 SMALL_SET = 10  # images; below it, mapping keeps two-view tracks (see incremental_mapping)
+MAPPERS = ("incremental", "global")
 #: mapping options of dense matches (module docstring, step 4): per-pair keypoints, few long tracks
 DENSE_MAPPER = {"triangulation": {"ignore_two_view_tracks": False}}
+#: the same for the global mapper: its retriangulation keeps two-view tracks too (its track
+#: establishment and global positioning use the tracks of >= 3 views either way)
+DENSE_GLOBAL_MAPPER = {"mapper": {"retriangulation": {"ignore_two_view_tracks": False}}}
+
+# The model check (module docstring, step 4c). Six images of random noise matched by SGFormer: all
+# 15 pairs passed verification (about 10 % of their ~350 matches each: RANSAC always finds some
+# epipolar geometry in random matches), and the mapping registered 2 of the 6 with 37-49 points,
+# every one seen in exactly those two images. Nothing in two views tells such a model from a real
+# one; a third view does: random matches do not chain through a third image.
+#: registered images a model needs (a two-view model is a relative pose that any two images give);
+#: an input of two images can only give two, and is held to that
+MIN_REG_IMAGES = 3
+#: 3D points seen in three or more images that a model needs: a third image registers on at
+#: least COLMAP's abs_pose_min_num_inliers (30) 2D-3D inliers, each a point then seen in three
+#: images, so a real model of >= 3 images has at least this many (the rendered 8-view facade with
+#: SIFT: 505; the temple with SIFT: 1209), a model of unrelated images none
+MIN_MULTIVIEW_POINTS = 30
 
 
 def merged_options(base: Mapping | None, update: Mapping | None) -> dict:
-    """``base`` updated by ``update``, one level of nested option groups merged, not replaced."""
-    out = {k: dict(v) if isinstance(v, Mapping) else v for k, v in (base or {}).items()}
+    """``base`` updated by ``update``, nested option groups merged (at any depth), not replaced."""
+    out = {k: merged_options(v, None) if isinstance(v, Mapping) else v for k, v in (base or {}).items()}
     for k, v in (update or {}).items():
-        out[k] = {**out[k], **v} if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+        out[k] = (merged_options(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict)
+                  else merged_options(v, None) if isinstance(v, Mapping) else v)
     return out
 
 
@@ -296,7 +351,10 @@ def _reader_options(camera_model: str, camera_params: str | None) -> dict:
 
 def database_sgformer(database: Path, image_dir: Path, names: Sequence[str], pairs_path: Path,
                       features: Path, matches: Path, camera_mode: str, camera_model: str,
-                      seed: int, camera_params: str | None = None) -> None:
+                      seed: int, camera_params: str | None = None) -> dict[str, float]:
+    """The database of dense (or sparse-baseline) matches + seeded verification; returns the wall
+    time (s) of the import and of the verification."""
+    t0 = time.perf_counter()
     colmap.create_empty_db(database)
     ids = colmap.import_images(database, image_dir, camera_mode, names,
                                options=_reader_options(camera_model, camera_params))
@@ -305,31 +363,41 @@ def database_sgformer(database: Path, image_dir: Path, names: Sequence[str], pai
         raise ReconstructionError(f"COLMAP could not import {len(missing)} images: {missing[:10]}")
     colmap.import_features({n: ids[n] for n in names}, database, features)
     colmap.import_matches(ids, database, pairs_path, matches)
+    t1 = time.perf_counter()
     colmap.verify_ransac(database, pairs_path, options=verification_options(seed))
+    return {"import": t1 - t0, "verification": time.perf_counter() - t1}
 
 
 def database_sift(database: Path, image_dir: Path, names: Sequence[str], pairs_path: Path,
                   camera_mode: str, camera_model: str, seed: int, num_threads: int = -1,
-                  camera_params: str | None = None) -> None:
-    """pycolmap SIFT extraction + matching of the listed pairs + seeded verification."""
+                  camera_params: str | None = None) -> dict[str, float]:
+    """pycolmap SIFT extraction + matching of the listed pairs + seeded verification; returns the
+    wall time (s) of each. Matching and verification run one after the other (the matcher's own
+    verification skipped, then ``pycolmap.verify_matches`` with the same options, which gives the
+    same geometries: checked pair by pair on the rendered facade set) so that each has its time."""
     colmap.create_empty_db(database)
     mode = getattr(pycolmap.CameraMode, camera_mode.upper())
+    t0 = time.perf_counter()
     with colmap.quiet_colmap():
         pycolmap.extract_features(
             str(database), str(image_dir), image_names=list(names), camera_mode=mode,
             reader_options=pycolmap.ImageReaderOptions(_reader_options(camera_model, camera_params)),
             extraction_options=pycolmap.FeatureExtractionOptions({"num_threads": num_threads}),
             device=pycolmap.Device.cpu)
+        t1 = time.perf_counter()
         pycolmap.match_image_pairs(
             str(database),
-            matching_options=pycolmap.FeatureMatchingOptions({"num_threads": num_threads}),
+            matching_options=pycolmap.FeatureMatchingOptions({"num_threads": num_threads,
+                                                              "skip_geometric_verification": True}),
             pairing_options=pycolmap.ImportedPairingOptions({"match_list_path": str(pairs_path)}),
-            verification_options=pycolmap.TwoViewGeometryOptions(verification_options(seed)),
             device=pycolmap.Device.cpu)
+    t2 = time.perf_counter()
     ids = colmap.get_image_ids(database)
     missing = [n for n in names if n not in ids]
     if missing:
         raise ReconstructionError(f"COLMAP could not import {len(missing)} images: {missing[:10]}")
+    colmap.verify_ransac(database, pairs_path, options=verification_options(seed))
+    return {"extraction": t1 - t0, "matching": t2 - t1, "verification": time.perf_counter() - t2}
 
 
 def verified_pairs(database: Path) -> list[tuple[int, int, int]]:
@@ -364,10 +432,9 @@ def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_imag
     # those two images) and drops a pair left with < abs_pose_min_num_inliers (30) points ("bad
     # initial pair"): in a small set most points are two-view tracks (4 maupertuis drone photos:
     # 14 points of 656 inliers, no model from either matcher), so small sets keep them.
-    base = merged_options({"min_model_size": min(10, max(2, num_images // 2)),
-                           "triangulation": {"ignore_two_view_tracks": num_images >= SMALL_SET}}, options)
+    effective = incremental_options(num_images, seed, num_threads, options)
     for k in range(max(1, max_attempts)):
-        opts = mapper_options(seed, num_threads, base)
+        opts = merged_options(effective, None)
         init = None
         relaxed = {}
         if k > 0:
@@ -409,13 +476,199 @@ def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_imag
         if best is not None and best.num_reg_images() >= num_images:
             break
     if best is None:
-        top = ", ".join(f"{a}-{b}: {n}" for a, b, n in candidates[:4])
+        why = initial_pair_report(database, candidates, attempts, effective, seed)
         raise ReconstructionError(
-            f"Could not reconstruct any model from {database} in {len(attempts)} attempts: COLMAP "
-            f"found no usable initial pair ({len(candidates)} verified pairs; most inliers, by image "
-            f"id: {top}). An initial pair needs >= 100 inliers and a wide enough baseline "
-            "(triangulation angle); add images between the views, or give --camera-params")
+            f"Could not reconstruct any model from {database} in {len(attempts)} attempt(s): no usable "
+            f"initial pair among {len(candidates)} verified pairs; {why}")
     return best, attempts
+
+
+def incremental_options(num_images: int, seed: int = 0, num_threads: int = 1,
+                        options: Mapping | None = None) -> dict:
+    """The options of the first incremental mapping attempt (``pycolmap.IncrementalPipelineOptions``
+    fields set on top of pycolmap's defaults; the retries add an initial pair and relaxations)."""
+    base = merged_options({"min_model_size": min(10, max(2, num_images // 2)),
+                           "triangulation": {"ignore_two_view_tracks": num_images >= SMALL_SET}}, options)
+    return mapper_options(seed, num_threads, base)
+
+
+# What an initial pair of incremental mapping must pass in pycolmap 4.2.1
+# (IncrementalMapperImpl::EstimateInitialTwoViewGeometry, then IncrementalPipeline::
+# InitializeReconstruction): its verified inlier matches re-estimated at ``init_max_error`` px, at
+# least ``init_min_num_inliers`` inliers, forward motion |t_z| < ``init_max_forward_motion``, a median
+# triangulation angle above ``init_min_tri_angle``, then at least ``abs_pose_min_num_inliers`` points
+# triangulated at that angle. Without a model COLMAP relaxes the inlier count and the angle twice,
+# each by half: the least it accepts is a quarter of each.
+_RELAXED = 4
+
+
+def _triangulation_angles(cam2_from_cam1: pycolmap.Rigid3d, rays1: np.ndarray, rays2: np.ndarray) -> np.ndarray:
+    """Triangulation angles (deg) of the midpoints of matched rays (camera frames); NaN behind a camera."""
+    R = np.asarray(cam2_from_cam1.rotation.matrix())
+    c2 = -R.T @ np.asarray(cam2_from_cam1.translation)  # second centre in the first camera's frame
+    d1, d2 = rays1, rays2 @ R  # both directions in the first camera's frame
+    a, b, c = (d1 * d1).sum(1), (d1 * d2).sum(1), (d2 * d2).sum(1)
+    d, e = d1 @ c2, d2 @ c2
+    den = a * c - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s1, s2 = (c * d - b * e) / den, (b * d - a * e) / den
+        X = 0.5 * (s1[:, None] * d1 + c2 + s2[:, None] * d2)
+        u, v = X, X - c2
+        cos = (u * v).sum(1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+    angle = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    angle[~((s1 > 0) & (s2 > 0) & np.isfinite(angle))] = np.nan
+    return angle
+
+
+def initial_pair_test(database: Path, id0: int, id1: int, options: Mapping, seed: int = 0) -> dict:
+    """COLMAP's initial-pair test (the comment above) re-run on one verified pair, at the most
+    relaxed thresholds: {"names", "inliers", "tri_angle_deg", "forward_motion", "points", the
+    thresholds, "failed": [what failed, in words]}."""
+    defaults = pycolmap.IncrementalMapperOptions()
+    m = dict(options.get("mapper", {}))
+    least_inliers = int(m.get("init_min_num_inliers", defaults.init_min_num_inliers)) // _RELAXED
+    least_angle = float(m.get("init_min_tri_angle", defaults.init_min_tri_angle)) / _RELAXED
+    max_forward = float(m.get("init_max_forward_motion", defaults.init_max_forward_motion))
+    min_points = int(m.get("abs_pose_min_num_inliers", defaults.abs_pose_min_num_inliers))
+    with colmap.open_database(database) as db:
+        im0, im1 = db.read_image(id0), db.read_image(id1)
+        cam0, cam1 = db.read_camera(im0.camera_id), db.read_camera(im1.camera_id)
+        k0 = np.asarray(db.read_keypoints(id0))[:, :2].astype(np.float64)
+        k1 = np.asarray(db.read_keypoints(id1))[:, :2].astype(np.float64)
+        verified = np.asarray(db.read_two_view_geometry(id0, id1).inlier_matches, dtype=np.uint32)
+    out = {"names": [im0.name, im1.name], "verified_inliers": len(verified), "least_inliers": least_inliers,
+           "least_tri_angle_deg": least_angle, "max_forward_motion": max_forward, "least_points": min_points,
+           "inliers": 0, "tri_angle_deg": None, "forward_motion": None, "points": 0, "failed": []}
+    ransac = {"max_error": float(m.get("init_max_error", defaults.init_max_error)), "min_num_trials": 30,
+              "random_seed": int(seed)}
+    tvg = pycolmap.estimate_two_view_geometry(cam0, k0, cam1, k1, np.ascontiguousarray(verified),
+                                              pycolmap.TwoViewGeometryOptions({"ransac": ransac}))
+    if not len(tvg.inlier_matches) or not pycolmap.estimate_two_view_geometry_pose(cam0, k0, cam1, k1, tvg):
+        out["failed"].append("no relative pose from its matches")
+        return out
+    inl = np.asarray(tvg.inlier_matches)
+    rays0 = np.asarray(cam0.cam_from_img(k0[inl[:, 0]]))
+    rays1 = np.asarray(cam1.cam_from_img(k1[inl[:, 1]]))
+    angles = _triangulation_angles(tvg.cam2_from_cam1, np.c_[rays0, np.ones(len(inl))],
+                                   np.c_[rays1, np.ones(len(inl))])
+    out.update(inliers=len(inl), tri_angle_deg=float(np.degrees(tvg.tri_angle)),
+               forward_motion=float(abs(np.asarray(tvg.cam2_from_cam1.translation)[2])),
+               points=int(np.sum(angles >= least_angle)))
+    if out["inliers"] < least_inliers:
+        out["failed"].append(f"{out['inliers']} inliers (at {ransac['max_error']:g} px; COLMAP needs >= "
+                             f"{least_inliers})")
+    if out["forward_motion"] >= max_forward:
+        out["failed"].append(f"forward motion {out['forward_motion']:.2f} (COLMAP needs < {max_forward:g}: "
+                             "the camera moved along its optical axis)")
+    if out["tri_angle_deg"] <= least_angle:
+        out["failed"].append(f"triangulation angle {out['tri_angle_deg']:.1f} deg (COLMAP needs > "
+                             f"{least_angle:g} deg: the views are too close together for depth)")
+    elif out["points"] < min_points:
+        out["failed"].append(f"about {out['points']} points triangulated at >= {least_angle:g} deg (COLMAP "
+                             f"needs >= {min_points})")
+    return out
+
+
+def initial_pair_report(database: Path, candidates: Sequence[tuple[int, int, int]], attempts: Sequence[dict],
+                        options: Mapping, seed: int = 0, limit: int = 3) -> str:
+    """Why the verified pairs with most inliers (up to ``limit``) could not start a model, in one
+    line: COLMAP's initial-pair test re-run on each (:func:`initial_pair_test`), with a remedy."""
+    tests = [initial_pair_test(database, a, b, options, seed) for a, b, _ in candidates[:limit]]
+    first = tests[0]
+    pair = f"{first['names'][0]} - {first['names'][1]} ({first['verified_inliers']} verified inliers)"
+    if first["failed"]:
+        why = f"the pair with most inliers, {pair}, fails COLMAP's initial-pair test: " + ", ".join(first["failed"])
+    else:
+        why = (f"the pair with most inliers, {pair}, passes COLMAP's initial-pair test ({first['inliers']} "
+               f"inliers, triangulation angle {first['tri_angle_deg']:.1f} deg, about {first['points']} points) "
+               "but its model did not survive bundle adjustment and filtering (reprojection errors, "
+               "a focal length out of range)")
+    others = [t for t in tests[1:]]
+    if others:
+        narrow = sum(any("triangulation angle" in f for f in t["failed"]) for t in others)
+        few = sum(any("inliers (at" in f for f in t["failed"]) for t in others)
+        why += (f"; of the next {len(others)} pairs, {narrow} too narrow (triangulation angle), {few} with too few "
+                "inliers")
+    remedy = ("add views taken further apart (a wider baseline)" if any("triangulation angle" in f for f in first["failed"])
+              else "add images between the views, or give --camera-params")
+    return f"{why}; {remedy}"
+
+
+def global_options(num_images: int, seed: int = 0, num_threads: int = 1, options: Mapping | None = None) -> dict:
+    """The options of global mapping (``pycolmap.GlobalPipelineOptions`` fields set on top of
+    pycolmap's defaults): the thread count and the seed (the pipeline hands them on to rotation
+    averaging, global positioning, bundle adjustment and retriangulation; one thread and a seed:
+    the same model for the same input), CPU solvers (global positioning and bundle adjustment
+    default to the GPU where pycolmap has CUDA: other numbers on other machines), and, as in
+    incremental mapping, two-view tracks kept in the retriangulation of small sets. ``options``
+    (``main``'s ``mapper``) win."""
+    base = {"num_threads": int(num_threads), "random_seed": int(seed), "min_model_size": min(3, num_images),
+            "mapper": {"num_threads": int(num_threads), "random_seed": int(seed),
+                       "global_positioning": {"use_gpu": False},
+                       "bundle_adjustment": {"ceres": {"use_gpu": False}},
+                       "retriangulation": {"ignore_two_view_tracks": num_images >= SMALL_SET}}}
+    return merged_options(base, options)
+
+
+def global_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_images: int, seed: int = 0,
+                   num_threads: int = 1, options: Mapping | None = None
+                   ) -> tuple[pycolmap.Reconstruction, list[dict]]:
+    """pycolmap's global SfM (GLOMAP: ``pycolmap.global_mapping``) on ``database`` as it stands (the
+    pair filter's drops included); returns the largest model and one "attempt" record (the same
+    record as :func:`incremental_mapping`'s, for the summary)."""
+    models_dir = sfm_dir / "models"
+    if models_dir.exists():
+        shutil.rmtree(models_dir)
+    out_dir = models_dir / "global"
+    out_dir.mkdir(parents=True)
+    candidates = verified_pairs(database)
+    logger.info("%d verified pairs (median %d inliers).", len(candidates),
+                int(np.median([c[2] for c in candidates])) if candidates else 0)
+    if not candidates:
+        raise ReconstructionError(f"No image pair survived geometric verification ({database}): the "
+                                  "images do not overlap enough, or the matcher found too few matches")
+    opts = global_options(num_images, seed, num_threads, options)
+    t0 = time.perf_counter()
+    with colmap.quiet_colmap():
+        models = pycolmap.global_mapping(str(database), str(image_dir), str(out_dir),
+                                         options=pycolmap.GlobalPipelineOptions(opts))
+    largest = max(models.values(), key=_model_key) if models else None
+    info = {"attempt": 1, "mapper": "global", "init_pair": None, "relaxed": {}, "num_models": len(models),
+            "seconds": time.perf_counter() - t0,
+            "num_reg_images": largest.num_reg_images() if largest else 0,
+            "num_points3D": largest.num_points3D() if largest else 0}
+    logger.info("Global mapping: %d models, largest %d / %d images, %d points (%.1f s).", len(models),
+                info["num_reg_images"], num_images, info["num_points3D"], info["seconds"])
+    if largest is None:
+        raise ReconstructionError(
+            f"Global mapping (pycolmap GLOMAP) gave no model of >= {opts['min_model_size']} images from "
+            f"{len(candidates)} verified pairs of {database}: rotation averaging or global positioning "
+            "failed (it needs points seen in >= 3 images, and focal lengths near the truth); try "
+            "--mapper incremental, or give --camera-params")
+    return largest, [info]
+
+
+def model_check(rec: pycolmap.Reconstruction, num_images: int) -> dict:
+    """Whether ``rec`` is a real model (module docstring, step 4c): >= :data:`MIN_REG_IMAGES`
+    registered images (all of them for an input of two) and >= :data:`MIN_MULTIVIEW_POINTS` points
+    seen in three or more images (not asked of a two-view model). Returns ``{"passed", "failed":
+    [test names], "reason": one line with the numbers, "num_reg_images", "min_reg_images",
+    "num_points_3plus_views", "min_points_3plus_views"}``."""
+    reg = rec.num_reg_images()
+    multi = int(sum(1 for p in rec.points3D.values() if p.track.length() >= 3))
+    need_reg = min(MIN_REG_IMAGES, num_images)
+    need_multi = MIN_MULTIVIEW_POINTS if need_reg >= 3 else 0
+    failed, why = [], []
+    if reg < need_reg:
+        failed.append("registered images")
+        why.append(f"{reg} of {num_images} images registered (needs >= {need_reg}: any two images give a "
+                   "relative pose and two-view points, unrelated ones too)")
+    if multi < need_multi:
+        failed.append("points seen in >= 3 images")
+        why.append(f"{multi} of {rec.num_points3D()} points seen in >= 3 images (needs >= {need_multi}: random "
+                   "matches do not chain through a third view)")
+    return {"passed": not failed, "failed": failed, "reason": "; ".join(why), "num_reg_images": reg,
+            "min_reg_images": need_reg, "num_points_3plus_views": multi, "min_points_3plus_views": need_multi}
 
 
 def _first_pair(rec: pycolmap.Reconstruction, candidates: Sequence[tuple[int, int, int]]) -> tuple[int, int]:
@@ -503,21 +756,35 @@ def summarize(rec: pycolmap.Reconstruction, names: Sequence[str]) -> dict:
             "registered": sorted(reg), "unregistered": sorted(set(names) - set(reg))}
 
 
+PHASES = ("matching", "verification", "pair_filter", "mapping", "checks")
+
+
 def summary_markdown(s: dict) -> str:
     rows = [("images registered", f"{s['num_reg_images']} / {s['num_images']}"),
             ("3D points", s["num_points3D"]), ("mean track length", f"{s['mean_track_length']:.2f}"),
             ("mean reprojection error (px)", "-" if s["mean_reprojection_error"] is None
              else f"{s['mean_reprojection_error']:.3f}"),
-            ("mapping attempts", f"{len(s['attempts'])} (of at most {s['max_attempts']})"),
-            ("pairs", f"{s['num_pairs']} ({s['pairs']})"), ("matcher", s["matcher"]),
-            ("time (s)", f"{s['seconds']:.1f}")]
+            ("mapper", s.get("mapper", "incremental")),
+            ("mapping attempts", f"{len(s['attempts'])} (of at most {s['max_attempts']})"
+             if s.get("mapper", "incremental") == "incremental" else "1 (global: one solve)"),
+            ("pairs", f"{s['num_pairs']} ({s['pairs']})"), ("matcher", s["matcher"])]
+    mc = s.get("model_check")
+    if mc is not None:
+        rows.append(("model check", f"passed ({mc['num_reg_images']} images registered, "
+                                    f"{mc['num_points_3plus_views']} points seen in >= 3 images)" if mc["passed"]
+                     else f"**FAILED** ({', '.join(mc['failed'])}): {mc['reason']}"))
     pf, fc = s.get("pair_filter"), s.get("fold_check")
-    rows.insert(-1, ("pair filter", "none" if not pf else
-                     f"rotation consensus: kept {pf['pairs_kept']} of {pf['pairs_verified']} verified pairs"))
+    rows.append(("pair filter", "none" if not pf else
+                 f"rotation consensus: kept {pf['pairs_kept']} of {pf['pairs_verified']} verified pairs"))
     if fc is not None:
-        rows.insert(-1, ("fold check (no reference needed)",
-                         f"{len(fc['suspected'])} suspected: {', '.join(fc['suspected'][:8])}" if fc["suspected"]
-                         else f"no suspected fold ({fc['pairs_checked']} pairs checked)"))
+        rows.append(("fold check (no reference needed)",
+                     f"{len(fc['suspected'])} suspected: {', '.join(fc['suspected'][:8])}" if fc["suspected"]
+                     else f"no suspected fold ({fc['pairs_checked']} pairs checked)"))
+    ph = s.get("phase_seconds") or {}
+    if ph:
+        rows.append(("time per phase (s)" + (", of the reused run" if s.get("reused") else ""),
+                     ", ".join(f"{k.replace('_', ' ')} {ph[k]:.1f}" for k in PHASES if ph.get(k) is not None)))
+    rows.append(("time (s)", f"{s['seconds']:.1f}"))
     ce = s.get("camera_errors") or {}
     if "centre_error" in ce:
         rows += [("camera centre error, median / max", f"{ce['centre_error']['median']:.4g} / "
@@ -543,11 +810,20 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
          camera_params: str | None = None, reference: str | Path | None = None, rotation_tta: bool = False, seed: int = 0,
          max_attempts: int = 3, num_threads: int = 1, max_kps: int = 8192,
          mapper: Mapping | None = None, overwrite: bool = False, resize_max: int | None = None,
-         setup: matching.MatchingSetup | None = None, pair_filter: str = "rotations") -> dict:
-    """SfM of a photo folder; returns the summary dict (also ``summary.json``)."""
+         setup: matching.MatchingSetup | None = None, pair_filter: str = "rotations",
+         mapper_type: str = "incremental") -> dict:
+    """SfM of a photo folder; returns the summary dict (also ``summary.json``).
+
+    ``mapper_type``: ``incremental`` (``pycolmap.incremental_mapping`` with retries) or ``global``
+    (``pycolmap.global_mapping``, GLOMAP); ``mapper``: option overrides of that mapper
+    (``IncrementalPipelineOptions`` / ``GlobalPipelineOptions`` fields, nested groups as dicts).
+    Raises :class:`ReconstructionError` when no model, or no reliable one (:func:`model_check`),
+    comes out; ``summary.json`` / ``summary.md`` are written first and say which test failed."""
     t_start = time.perf_counter()
     if pair_filter not in PAIR_FILTERS:
         raise ReconstructionError(f"--pair-filter must be one of {PAIR_FILTERS}, not {pair_filter!r}")
+    if mapper_type not in MAPPERS:
+        raise ReconstructionError(f"--mapper must be one of {MAPPERS}, not {mapper_type!r}")
     image_dir, sfm_dir = Path(images), Path(outputs)
     names = list_images(image_dir, image_list)
     sfm_dir.mkdir(parents=True, exist_ok=True)
@@ -558,8 +834,18 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
         setup = setup or matching.matching_setup(matcher, conf_name, weights, preset,
                                                  rotation_tta=rotation_tta, resize_max=resize_max)
         label = setup.label
-    if setup is not None:  # the user's --mapper options win over the dense defaults
-        mapper = merged_options(DENSE_MAPPER, mapper)
+    # the user's --mapper options win over the dense defaults; the pair filter's calibration
+    # mappings are incremental whatever the mapper
+    filter_mapper = merged_options(DENSE_MAPPER, None) if setup is not None else None
+    if mapper_type == "incremental":
+        if setup is not None:
+            mapper = merged_options(DENSE_MAPPER, mapper)
+        filter_mapper = mapper
+        effective = incremental_options(len(names), seed, num_threads, mapper)
+    else:
+        if setup is not None:
+            mapper = merged_options(DENSE_GLOBAL_MAPPER, mapper)
+        effective = global_options(len(names), seed, num_threads, mapper)
     pair_list, strategy = make_pairs(names, pairs, image_dir, sfm_dir, num_matched, overlap, loop,
                                      exhaustive_max, seed)
     pairs_path = sfm_dir / f"pairs-{strategy}.txt"
@@ -567,12 +853,16 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
     if camera_mode == "auto":
         camera_mode, why = colmap.auto_camera_mode(image_dir, names)
         logger.info("Camera mode auto -> %s (%s).", camera_mode, why)
-    logger.info("%d images, %d pairs (%s), matcher %s.", len(names), len(pair_list), strategy, label)
+    logger.info("%d images, %d pairs (%s), matcher %s, %s mapping.", len(names), len(pair_list), strategy,
+                label, mapper_type)
 
     database = sfm_dir / "database.db"
+    phases: dict[str, float | None] = {}
     if setup is not None:
+        t0 = time.perf_counter()
         features, matches = matching.run_dense(setup, pairs_path, image_dir, export_dir=sfm_dir,
                                                max_kps=max_kps, overwrite=overwrite)
+        phases["matching"] = time.perf_counter() - t0
         fingerprint = matching.matches_fingerprint(matches)
     else:
         features = matches = None
@@ -582,6 +872,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
              "matcher": label, "matches_fingerprint": fingerprint, "camera_mode": camera_mode,
              "camera_model": camera_model, "camera_params": camera_params, "seed": seed, "max_attempts": max_attempts,
              "num_threads": num_threads, "mapper": dict(mapper or {}),
+             "mapping": {"method": mapper_type, "pycolmap": pycolmap.__version__, "options": effective},
              "pair_filter": pair_filter if pair_filter == "none" else f"{pair_filter}-v{viewgraph.VERSION}",
              "version": sgformer_hloc.__version__}
     summary_path = sfm_dir / "summary.json"
@@ -589,47 +880,59 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
     if not overwrite and summary_path.exists() and all((sfm_dir / f).exists() for f in MODEL_FILES[:3]):
         try:
             old = json.loads(summary_path.read_text())
-            reused = old.get("inputs") == stamp
+            reused = old.get("inputs") == hio.jsonable(stamp)
         except json.JSONDecodeError:
             reused = False
     if reused:
         rec = pycolmap.Reconstruction(str(sfm_dir))
         attempts, filtered, folds = old["attempts"], old.get("pair_filter"), old.get("fold_check")
+        phases = {**(old.get("phase_seconds") or {}), **{k: v for k, v in phases.items() if k == "matching"}}
         logger.info("Reusing the model in %s (same inputs; --overwrite to redo).", sfm_dir)
     else:
-        t0 = time.perf_counter()
         if setup is not None:
-            database_sgformer(database, image_dir, names, pairs_path, features, matches, camera_mode,
-                              camera_model, seed, camera_params)
+            t = database_sgformer(database, image_dir, names, pairs_path, features, matches, camera_mode,
+                                  camera_model, seed, camera_params)
+            phases["verification"] = t["import"] + t["verification"]
         else:
-            database_sift(database, image_dir, names, pairs_path, camera_mode, camera_model, seed,
-                          num_threads=num_threads, camera_params=camera_params)
-        t_db = time.perf_counter() - t0
+            t = database_sift(database, image_dir, names, pairs_path, camera_mode, camera_model, seed,
+                              num_threads=num_threads, camera_params=camera_params)
+            phases["matching"] = t["extraction"] + t["matching"]  # SIFT: extraction included
+            phases["verification"] = t["verification"]
         verified = viewgraph.read_verified(database)
         filtered = None
+        t0 = time.perf_counter()
         if pair_filter == "rotations":
             filtered = filter_pairs(database, verified, image_dir, sfm_dir, len(names), seed,
-                                    num_threads, mapper)
-        rec, attempts = incremental_mapping(database, image_dir, sfm_dir, len(names), seed,
-                                            max_attempts, num_threads, mapper)
+                                    num_threads, filter_mapper)
+        phases["pair_filter"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if mapper_type == "incremental":
+            rec, attempts = incremental_mapping(database, image_dir, sfm_dir, len(names), seed,
+                                                max_attempts, num_threads, mapper)
+        else:
+            rec, attempts = global_mapping(database, image_dir, sfm_dir, len(names), seed, num_threads, mapper)
+        phases["mapping"] = time.perf_counter() - t0
         write_model(rec, sfm_dir)
+        t0 = time.perf_counter()
         folds = viewgraph.fold_check(rec, verified, seed=seed)
+        phases["checks"] = time.perf_counter() - t0
         if folds["suspected"]:
             logger.warning("Fold check: %d registered image(s) disagree with most of their verified "
                            "pairs' rotations (suspected folds): %s", len(folds["suspected"]),
                            folds["suspected"][:20])
-        logger.info("Database and verification: %.1f s; mapping: %.1f s.", t_db,
-                    sum(a["seconds"] for a in attempts))
+        logger.info("Time per phase (s): %s.", ", ".join(f"{k} {v:.1f}" for k, v in phases.items()))
+    check = model_check(rec, len(names))
     summary = {"job": JOB, "version": sgformer_hloc.__version__, "inputs": stamp, "matcher": label,
-               "pairs": strategy, "num_pairs": len(pair_list), **summarize(rec, names),
+               "mapper": mapper_type, "pairs": strategy, "num_pairs": len(pair_list), **summarize(rec, names),
                "attempts": attempts, "max_attempts": max_attempts, "reused": reused,
-               "pair_filter": filtered, "fold_check": folds,
+               "model_check": check, "pair_filter": filtered, "fold_check": folds,
                "model": str(sfm_dir), "features": str(features) if features else None,
                "matches": str(matches) if matches else None}
     if setup is not None and isinstance(setup.hook, matching.RotationTTA):
         summary["rotation_tta"] = {"pairs": setup.hook.calls, "rotated": setup.hook.rotated}
     if ref_cams is not None:
         summary["camera_errors"] = camera_errors(rec, ref_cams)
+    summary["phase_seconds"] = phases
     summary["seconds"] = time.perf_counter() - t_start
     title = f"{label}: {rec.num_reg_images()}/{len(names)} images, {rec.num_points3D()} points"
     picture = viz.plot_model(rec, sfm_dir / "model_top.png", title=title)
@@ -643,6 +946,8 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
                 if summary["mean_reprojection_error"] is not None else "-", len(attempts))
     if summary["unregistered"]:
         logger.info("Not registered: %s", summary["unregistered"][:20])
+    if not check["passed"]:
+        raise ReconstructionError(f"no reliable model: {check['reason']} (summary in {sfm_dir / 'summary.md'})")
     return summary
 
 
@@ -668,8 +973,8 @@ def cli(argv: list[str] | None = None) -> dict:
                    help="with no --weights: randomly initialised weights (pipeline tests only)")
     g.add_argument("--conf", default="sgformer", help="dense conf (default: sgformer, 1 px cells)")
     g.add_argument("--max-kps", type=int, default=8192, help="keypoints kept per image (default: 8192)")
-    g.add_argument("--resize-max", type=int, default=None,
-                   help="sgformer: longest image side given to the network (default: the conf's, 1024)")
+    g.add_argument("--resize-max", type=parse_resize_max, default=None,
+                   help=f"given to the matcher: {RESIZE_MAX_HELP} (default: the conf's, 1024)")
     g.add_argument("--rotation-tta", action="store_true",
                    help="sgformer: also match image 1 rotated by 180 deg, keep the better orientation "
                         "(for upside-down views, e.g. Middlebury temple 12-16; doubles matching time)")
@@ -681,6 +986,11 @@ def cli(argv: list[str] | None = None) -> dict:
     g.add_argument("--overlap", type=int, default=10, help="sequential: successors per image (default: 10)")
     g.add_argument("--loop", action="store_true", help="sequential: close the ring (last with first)")
     g = parser.add_argument_group("mapping")
+    g.add_argument("--mapper", choices=MAPPERS, default="incremental",
+                   help="incremental (default): COLMAP's incremental mapping, retried from other initial "
+                        "pairs while images are missing; global: pycolmap's global SfM (GLOMAP: rotation "
+                        "averaging, global positioning, bundle adjustment) on the same verified pairs, pair "
+                        "filter and fold check (docs/sfm_mappers.md)")
     g.add_argument("--camera-mode", choices=["auto", "single", "per_image", "per_folder"], default="auto",
                    help="COLMAP camera sharing (default: auto: one camera per folder when its images "
                         "share a size and have no EXIF focal length, else COLMAP's auto, one camera "
@@ -695,13 +1005,14 @@ def cli(argv: list[str] | None = None) -> dict:
                         "scenes that fold the model); none: map every verified pair")
     g.add_argument("--seed", type=int, default=0, help="seed of RANSAC and mapping (default: 0)")
     g.add_argument("--max-attempts", type=int, default=3,
-                   help="mapping attempts from different initial pairs while images are missing (default: 3)")
+                   help="incremental mapping attempts from different initial pairs while images are missing "
+                        "(default: 3)")
     g.add_argument("--num-threads", type=int, default=1,
                    help="threads of mapping and of SIFT extraction / matching / verification (default: 1, "
                         "deterministic; more is faster, not reproducible)")
     parser.add_argument("--reference", type=Path, default=None,
-                        help="reference cameras: a COLMAP model folder or a Middlebury *_par.txt; "
-                             "camera errors after similarity alignment")
+                        help="reference cameras: a COLMAP model folder, a Middlebury *_par.txt, or a posed "
+                             "scene's cameras.txt (or its folder); camera errors after similarity alignment")
     parser.add_argument("--overwrite", action="store_true", help="recompute matches and the model")
     jobs.add_logging_arguments(parser)
     args = jobs.parse_job_args(parser, argv)
@@ -712,7 +1023,8 @@ def cli(argv: list[str] | None = None) -> dict:
                     args.image_list, args.camera_mode, args.camera_model, args.camera_params,
                     args.reference,
                     args.rotation_tta, args.seed, args.max_attempts, args.num_threads, args.max_kps,
-                    overwrite=args.overwrite, resize_max=args.resize_max, pair_filter=args.pair_filter)
+                    overwrite=args.overwrite, resize_max=args.resize_max, pair_filter=args.pair_filter,
+                    mapper_type=args.mapper)
 
     summary = jobs.run_cli(JOB, run)
     print(summary["table"])

@@ -38,8 +38,11 @@ from .geometry import rotation_angle as _angle
 
 logger = logging.getLogger(__name__)
 
-#: bumped when the filter's results change for the same input (part of reconstruct's reuse stamp)
-VERSION = 2
+#: bumped when the filter's results change for the same input (part of reconstruct's reuse stamp);
+#: 3: the consensus rotations refined by pycolmap's rotation averaging (:func:`average_rotations`)
+VERSION = 3
+#: refinements of the consensus rotations (:func:`rotation_consensus`)
+AVERAGING = ("pycolmap", "chordal")
 #: agreement threshold between a pair's rotation and the graph's (deg). The temple's true pairs
 #: agree within 2-17 deg with an estimated focal length, its wrong ones disagree by 45-180 deg.
 THRESHOLD_DEG = 20.0
@@ -235,15 +238,80 @@ def _residuals(edges: Sequence[Edge], rot: Mapping[int, np.ndarray]) -> np.ndarr
     return np.array([_angle(e.R @ rot[e.id0] @ rot[e.id1].T) for e in edges])
 
 
+def average_rotations(nodes: Sequence[int], edges: Sequence[Edge], init: Mapping[int, np.ndarray],
+                      seed: int = 0) -> dict[int, np.ndarray]:
+    """Absolute rotations (world -> camera) of ``nodes`` from the relative rotations of ``edges``
+    (weighted by their inliers) by pycolmap's rotation averaging (``pycolmap.run_rotation_averaging``,
+    GLOMAP's solver: L1, then IRLS with Geman-McClure weights), started from ``init``.
+
+    pycolmap solves the largest connected component of the pose graph only, so each component of
+    ``edges`` is solved on its own; a node without an edge keeps its ``init`` rotation. Its own
+    outlier filter (``max_rotation_error_deg``) is off: which pairs agree is the caller's test. The
+    translations of the pose-graph edges are left at zero: rotation averaging does not read them."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    out = {n: np.asarray(init[n], np.float64) for n in nodes}
+    if not edges:
+        return out
+    index = {n: k for k, n in enumerate(nodes)}
+    _, label = connected_components(coo_matrix(
+        (np.ones(len(edges)), ([index[e.id0] for e in edges], [index[e.id1] for e in edges])),
+        shape=(len(nodes),) * 2), directed=False)
+    opts = pycolmap.RotationEstimatorOptions({
+        "random_seed": int(seed), "skip_initialization": True, "max_rotation_error_deg": 0.0,
+        "reweighting": pycolmap.RotationAveragingReweighting.INLIER_MATCH_COUNT})
+    for comp in np.unique(label[[index[e.id0] for e in edges]]):
+        members = [n for n in nodes if label[index[n]] == comp]
+        ids = {n: k + 1 for k, n in enumerate(members)}  # pycolmap's ids start at 1
+        rec = pycolmap.Reconstruction()
+        for n, i in ids.items():
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_PINHOLE", width=2, height=2,
+                                                            params=[1.0, 1.0, 1.0], camera_id=i))
+            rec.add_image_with_trivial_frame(
+                pycolmap.Image(name=str(n), keypoints=np.zeros((0, 2)), camera_id=i, image_id=i),
+                pycolmap.Rigid3d(pycolmap.Rotation3d(_project_so3(out[n])), np.zeros(3)))
+        graph = pycolmap.PoseGraph()
+        for e in edges:
+            if e.id0 in ids:
+                graph.add_edge(ids[e.id0], ids[e.id1], pycolmap.PoseGraphEdge(
+                    cam2_from_cam1=pycolmap.Rigid3d(pycolmap.Rotation3d(_project_so3(e.R)), np.zeros(3)),
+                    num_matches=int(e.inliers)))
+        if not pycolmap.run_rotation_averaging(opts, graph, rec, []):
+            logger.debug("pycolmap rotation averaging failed on a component of %d images", len(ids))
+            continue
+        for n, i in ids.items():
+            image = rec.images[i]
+            if image.has_pose:
+                out[n] = np.asarray(image.cam_from_world().rotation.matrix())
+    return out
+
+
 def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_DEG,
-                       num_hypotheses: int = 100, seed: int = 0) -> Consensus:
+                       num_hypotheses: int = 100, seed: int = 0, averaging: str = "pycolmap") -> Consensus:
     """The set of pairs whose rotations agree with one orientation per camera, carrying the most
     inliers (RANSAC over spanning trees, then robust rotation averaging on the consensus).
 
     Hypotheses are built from the pairs with one rotation; planar pairs (candidate rotations) are
     judged against the result; pairs with neither (too few inliers) are kept. Components of the
     view graph are handled together (a spanning forest); the score only counts pairs inside a
-    component."""
+    component.
+
+    ``averaging``: the refinement of the best hypothesis: ``pycolmap`` (default,
+    :func:`average_rotations`) or ``chordal`` (this module's own inlier-weighted chordal averaging,
+    the filter before version 3). Both keep the same pairs on the tests' ring graphs (seeds 0-5,
+    40-70 wrong pairs), the rendered symmetric object (seed 1: 112 of 177 pairs) and the SIFT
+    temple; their rotations differ by up to 1.4 deg (L1 + IRLS against a weighted L2 mean).
+
+    Why pycolmap's rotation averaging replaces only the refinement, not the RANSAC over spanning
+    trees: it is a robust local solve from one start (its maximum spanning tree), which finds the
+    orientations nearest that start that most pairs fit, weighted by residual; the filter's test is
+    a different one, the orientations that carry the most inliers among all those the hypotheses
+    reach. The two agree where the strongest pairs are true: on every graph above, pycolmap's solve
+    of all pairs, without the RANSAC, drops the same pairs. They can part where a wrong pair is
+    among the strongest and bridges the graph (the doppelgangers of a symmetric object), the case
+    the filter is for; pycolmap's solve then starts from it, and the filter's results were measured
+    (temple, SGFormer, README) with the RANSAC. So the solver gets the consensus pairs only."""
     usable = [e for e in edges if e.R is not None]
     if not usable:
         return Consensus({}, [(e.id0, e.id1) for e in edges], [])
@@ -259,20 +327,35 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
         if score > best_score:
             best_rot, best_score = rot, score
     rot = best_rot
-    for _ in range(10):  # refine: inlier-weighted chordal averaging over the consensus pairs
+    if averaging == "pycolmap":
+        # refine: pycolmap's rotation averaging (GLOMAP's solver: L1 then IRLS, inlier-weighted)
+        # of the consensus pairs, from the hypothesis' rotations; the consensus is re-read from its
+        # result until it stands (a full solve per round, where the chordal refinement below takes
+        # one fixed-point step per round)
         inl = _residuals(usable, rot) < threshold_deg
-        new = {}
-        for n in nodes:
-            acc = np.zeros((3, 3))
-            for e, ok, wk in zip(usable, inl, w):
-                if not ok:
-                    continue
-                if e.id1 == n:
-                    acc += wk * (e.R @ rot[e.id0])
-                elif e.id0 == n:
-                    acc += wk * (e.R.T @ rot[e.id1])
-            new[n] = _project_so3(acc) if acc.any() else rot[n]
-        rot = new
+        for _ in range(5):
+            rot = average_rotations(nodes, [e for e, ok in zip(usable, inl) if ok], rot, seed=seed)
+            new = _residuals(usable, rot) < threshold_deg
+            if np.array_equal(new, inl):
+                break
+            inl = new
+    elif averaging == "chordal":
+        for _ in range(10):  # refine: inlier-weighted chordal averaging over the consensus pairs
+            inl = _residuals(usable, rot) < threshold_deg
+            new = {}
+            for n in nodes:
+                acc = np.zeros((3, 3))
+                for e, ok, wk in zip(usable, inl, w):
+                    if not ok:
+                        continue
+                    if e.id1 == n:
+                        acc += wk * (e.R @ rot[e.id0])
+                    elif e.id0 == n:
+                        acc += wk * (e.R.T @ rot[e.id1])
+                new[n] = _project_so3(acc) if acc.any() else rot[n]
+            rot = new
+    else:
+        raise ValueError(f"averaging must be one of {AVERAGING}, not {averaging!r}")
     residuals = dict(zip(((e.id0, e.id1) for e in usable), map(float, _residuals(usable, rot))))
     # planar pairs are judged once the consensus stands, by their best candidate, where both images
     # are in one component of the rotation graph (else they cannot be judged and are kept)

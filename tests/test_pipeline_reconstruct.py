@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from sgformer_hloc import geometry as geo
-from sgformer_hloc import matchers, matching, synthetic, viewgraph
+from sgformer_hloc import matchers, matching, retrieval, synthetic, viewgraph
 
 from conftest import load_job
 
@@ -192,9 +192,16 @@ def test_middlebury_temple(tmp_path, matcher):
 @pytest.mark.skipif(not MAUPERTUIS.is_dir(), reason="../shared/data/maupertuis is absent")
 @pytest.mark.skipif(not HAS_WEIGHTS, reason="sgformer_hloc/weights/demo.pt not trained yet")
 def test_maupertuis_sgformer(tmp_path):
-    s = _real(MAUPERTUIS / "images", tmp_path, MAUPERTUIS / "reconstruction", "sgformer")
-    # a model at all needs the two-view tracks of small sets (incremental_mapping); the two
-    # widest-apart views do not register (their matches to the others are mostly wrong, README)
+    """A model at all needs the two-view tracks of small sets (incremental_mapping); the two
+    widest-apart views do not register (their matches to the others are mostly wrong, README), so
+    the result is a two-view model of a four-image set, which the model check does not take for a
+    model of the set (reconstruct fails; the two-view numbers stay in summary.json)."""
+    try:
+        s = _real(MAUPERTUIS / "images", tmp_path, MAUPERTUIS / "reconstruction", "sgformer")
+    except Rc.ReconstructionError as err:
+        assert "no reliable model:" in str(err) and "images registered (needs >= 3" in str(err)
+        s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["model_check"]["passed"] == (s["num_reg_images"] >= 3)
     assert s["num_reg_images"] >= 2 and s["num_points3D"] > 1000
     assert s["camera_errors"]["rotation_error_deg"]["median"] < 3.0
 
@@ -249,3 +256,70 @@ def test_pair_filter_unfolds_a_symmetric_object(symmetric, tmp_path):
     assert len(wrong) >= 10 and len(wrong - dropped) <= 0.05 * len(wrong)  # the wrong pairs go (seed 1: all;
     # seed 0 keeps 2 of 64, harmless: the model is right)
     assert len(dropped & right) <= 0.02 * len(right)  # and nearly all right ones are kept
+
+
+# ---------------------------------------------------------------------------------------------
+# --mapper global: pycolmap's global SfM (GLOMAP) on the same database, pair filter and fold check
+
+
+def test_global_mapping_registers_all_and_is_deterministic(photos, tmp_path):
+    """The rendered facade (8 views, exact cameras): global mapping registers every view with
+    rotations within 1 deg and centres within 2 % of the scene radius of the truth (seen: 0.12 /
+    0.18 deg, 0.41 / 0.55 %), and gives the same model twice (one thread and the seed)."""
+    a, b = (Rc.main(photos["images"], tmp_path / f"g{i}", matcher="sift", reference=photos["reference"],
+                    mapper_type="global") for i in (1, 2))
+    assert a["mapper"] == "global" and a["model_check"]["passed"]
+    assert a["num_reg_images"] == len(photos["names"]) and a["num_points3D"] > 100
+    ce = a["camera_errors"]
+    assert ce["num_common"] == len(photos["names"])
+    assert ce["rotation_error_deg"]["max"] < 1.0 and ce["centre_error_relative"]["max"] < 0.02
+    assert a["num_points3D"] == b["num_points3D"] and a["registered"] == b["registered"]
+    pa, pb = (retrieval.reconstruction_poses(pycolmap.Reconstruction(str(tmp_path / f"g{i}"))) for i in (1, 2))
+    for name in pa:
+        np.testing.assert_allclose(pa[name], pb[name], atol=1e-9)
+    # the effective options are in the reuse stamp and the summary; each phase has its time
+    saved = json.loads((tmp_path / "g1" / "summary.json").read_text())
+    mapping = saved["inputs"]["mapping"]
+    assert mapping["method"] == "global" and mapping["pycolmap"] == pycolmap.__version__
+    assert mapping["options"]["num_threads"] == 1 and mapping["options"]["random_seed"] == 0
+    assert mapping["options"]["mapper"]["global_positioning"]["use_gpu"] is False
+    assert all(saved["phase_seconds"][k] >= 0 for k in ("matching", "verification", "pair_filter", "mapping"))
+    assert "time per phase (s) | matching" in (tmp_path / "g1" / "summary.md").read_text()
+    # another mapper is another model: not reused
+    c = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="incremental")
+    assert not c["reused"] and c["mapper"] == "incremental" and c["inputs"]["mapping"]["method"] == "incremental"
+    with pytest.raises(Rc.ReconstructionError, match="--mapper"):
+        Rc.main(photos["images"], tmp_path / "g3", matcher="sift", mapper_type="hierarchical")
+
+
+@pytest.fixture(scope="module")
+def small_symmetric(tmp_path_factory):
+    """The symmetric building of test_pair_filter_unfolds_a_symmetric_object, seed 1, at 320x240."""
+    return synthetic.write_symmetric_object(tmp_path_factory.mktemp("small_symmetric"), num_views=24,
+                                            image_size=(320, 240), seed=1)
+
+
+def test_global_mapping_with_the_pair_filter_on_a_symmetric_object(small_symmetric, tmp_path):
+    """The symmetric building on the global path: the same pair filter drops the doppelganger
+    pairs before rotation averaging, every camera comes out right (seen: 0.26 / 0.51 deg), and the
+    fold check runs on the global model and finds nothing. (Without the filter the global model
+    folds: rotation errors 58 / 179 deg, one camera flagged by the fold check; docs/sfm_mappers.md.)"""
+    symmetric = small_symmetric
+    ref = pycolmap.Reconstruction(str(symmetric["reference"]))
+    R = {im.name: np.asarray(im.cam_from_world().rotation.matrix()) for im in ref.images.values()}
+    s = Rc.main(symmetric["images"], tmp_path / "g", matcher="sift", reference=symmetric["reference"],
+                pairs="exhaustive", mapper_type="global")
+    assert s["mapper"] == "global" and s["model_check"]["passed"]
+    assert s["num_reg_images"] >= 20
+    assert s["camera_errors"]["rotation_error_deg"]["max"] < 3.0
+    fc = s["fold_check"]
+    assert fc["pairs_checked"] > 50 and not fc["suspected"]
+    pf = s["pair_filter"]
+    dropped = {tuple(sorted(p)) for p in pf["dropped"]}
+    v = viewgraph.read_verified(tmp_path / "g" / "database.db")  # after the filter: the kept pairs
+    kept = {tuple(sorted((v.names[a], v.names[b]))) for a, b, _ in v.geoms}
+    assert len(dropped) >= 10 and not dropped & kept and len(kept) == pf["pairs_kept"]
+    edges = viewgraph.relative_rotations(v, focal_ratio=pf["focal_ratio"])
+    wrong_kept = [e for e in edges if (r := e.residual(R[v.names[e.id0]], R[v.names[e.id1]])) is not None
+                  and r > viewgraph.THRESHOLD_DEG]
+    assert len(wrong_kept) <= 0.05 * len(dropped)  # the pairs rotation averaging saw were right
