@@ -476,7 +476,7 @@ def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_imag
         if best is not None and best.num_reg_images() >= num_images:
             break
     if best is None:
-        why = initial_pair_report(database, candidates, attempts, effective, seed)
+        why = initial_pair_report(database, candidates, effective, seed)
         raise ReconstructionError(
             f"Could not reconstruct any model from {database} in {len(attempts)} attempt(s): no usable "
             f"initial pair among {len(candidates)} verified pairs; {why}")
@@ -569,8 +569,8 @@ def initial_pair_test(database: Path, id0: int, id1: int, options: Mapping, seed
     return out
 
 
-def initial_pair_report(database: Path, candidates: Sequence[tuple[int, int, int]], attempts: Sequence[dict],
-                        options: Mapping, seed: int = 0, limit: int = 3) -> str:
+def initial_pair_report(database: Path, candidates: Sequence[tuple[int, int, int]], options: Mapping,
+                        seed: int = 0, limit: int = 3) -> str:
     """Why the verified pairs with most inliers (up to ``limit``) could not start a model, in one
     line: COLMAP's initial-pair test re-run on each (:func:`initial_pair_test`), with a remedy."""
     tests = [initial_pair_test(database, a, b, options, seed) for a, b, _ in candidates[:limit]]
@@ -581,15 +581,15 @@ def initial_pair_report(database: Path, candidates: Sequence[tuple[int, int, int
     else:
         why = (f"the pair with most inliers, {pair}, passes COLMAP's initial-pair test ({first['inliers']} "
                f"inliers, triangulation angle {first['tri_angle_deg']:.1f} deg, about {first['points']} points) "
-               "but its model did not survive bundle adjustment and filtering (reprojection errors, "
-               "a focal length out of range)")
-    others = [t for t in tests[1:]]
-    if others:
-        narrow = sum(any("triangulation angle" in f for f in t["failed"]) for t in others)
-        few = sum(any("inliers (at" in f for f in t["failed"]) for t in others)
+               "but COLMAP discarded the model it started there after bundle adjustment and point filtering")
+    others = tests[1:]
+    narrow = sum(any("triangulation angle" in f for f in t["failed"]) for t in others)
+    few = sum(any("inliers (at" in f for f in t["failed"]) for t in others)
+    if narrow or few:
         why += (f"; of the next {len(others)} pairs, {narrow} too narrow (triangulation angle), {few} with too few "
                 "inliers")
-    remedy = ("add views taken further apart (a wider baseline)" if any("triangulation angle" in f for f in first["failed"])
+    narrow_first = any("triangulation angle" in f for f in first["failed"])
+    remedy = ("add views taken further apart (a wider baseline)" if narrow_first
               else "add images between the views, or give --camera-params")
     return f"{why}; {remedy}"
 

@@ -38,11 +38,11 @@ from .geometry import rotation_angle as _angle
 
 logger = logging.getLogger(__name__)
 
-#: bumped when the filter's results change for the same input (part of reconstruct's reuse stamp);
-#: 3: the consensus rotations refined by pycolmap's rotation averaging (:func:`average_rotations`)
-VERSION = 3
-#: refinements of the consensus rotations (:func:`rotation_consensus`)
-AVERAGING = ("pycolmap", "chordal")
+#: bumped when the filter's results change for the same input (part of reconstruct's reuse stamp)
+VERSION = 2
+#: refinements of the consensus rotations (:func:`rotation_consensus`): the filter's own chordal
+#: averaging (the default) or pycolmap's rotation averaging (:func:`average_rotations`)
+AVERAGING = ("chordal", "pycolmap")
 #: agreement threshold between a pair's rotation and the graph's (deg). The temple's true pairs
 #: agree within 2-17 deg with an estimated focal length, its wrong ones disagree by 45-180 deg.
 THRESHOLD_DEG = 20.0
@@ -288,7 +288,7 @@ def average_rotations(nodes: Sequence[int], edges: Sequence[Edge], init: Mapping
 
 
 def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_DEG,
-                       num_hypotheses: int = 100, seed: int = 0, averaging: str = "pycolmap") -> Consensus:
+                       num_hypotheses: int = 100, seed: int = 0, averaging: str = "chordal") -> Consensus:
     """The set of pairs whose rotations agree with one orientation per camera, carrying the most
     inliers (RANSAC over spanning trees, then robust rotation averaging on the consensus).
 
@@ -297,21 +297,31 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
     view graph are handled together (a spanning forest); the score only counts pairs inside a
     component.
 
-    ``averaging``: the refinement of the best hypothesis: ``pycolmap`` (default,
-    :func:`average_rotations`) or ``chordal`` (this module's own inlier-weighted chordal averaging,
-    the filter before version 3). Both keep the same pairs on the tests' ring graphs (seeds 0-5,
-    40-70 wrong pairs), the rendered symmetric object (seed 1: 112 of 177 pairs) and the SIFT
-    temple; their rotations differ by up to 1.4 deg (L1 + IRLS against a weighted L2 mean).
+    ``averaging``: the refinement of the best hypothesis: ``chordal`` (default: inlier-weighted
+    chordal averaging over the consensus pairs, re-read each round) or ``pycolmap``
+    (:func:`average_rotations`, GLOMAP's L1 + IRLS solver, from the hypothesis' rotations).
 
-    Why pycolmap's rotation averaging replaces only the refinement, not the RANSAC over spanning
-    trees: it is a robust local solve from one start (its maximum spanning tree), which finds the
-    orientations nearest that start that most pairs fit, weighted by residual; the filter's test is
-    a different one, the orientations that carry the most inliers among all those the hypotheses
-    reach. The two agree where the strongest pairs are true: on every graph above, pycolmap's solve
-    of all pairs, without the RANSAC, drops the same pairs. They can part where a wrong pair is
-    among the strongest and bridges the graph (the doppelgangers of a symmetric object), the case
-    the filter is for; pycolmap's solve then starts from it, and the filter's results were measured
-    (temple, SGFormer, README) with the RANSAC. So the solver gets the consensus pairs only."""
+    Why pycolmap's rotation averaging does not replace the chordal refinement: it changes what the
+    filter keeps where the filter matters. Both keep the same pairs on the tests' ring graphs
+    (seeds 0-5, 40-70 wrong pairs), the rendered symmetric object (seed 1: 112 of 177 pairs) and
+    the temple with SIFT (30 of 33); on the temple with SGFormer (120 verified pairs, 83 of them
+    dropped) they part. The two solutions differ by about a degree, which puts a few pairs whose
+    residual is near the 20 deg threshold (14-22 deg) on the other side: with the first focal
+    estimate (2.66 x the longest side) pycolmap's drops three pairs that the chordal one keeps (two
+    of them true: 3.6 and 10.8 deg from the true cameras) and keeps one it drops; the second
+    calibration mapping then sees other pairs, its focal comes out 2.23 instead of 2.43 (the truth:
+    2.37), 5 of the 120 pairs end on the other side, and the model registers 11 of 16 views at 2.3
+    / 4.5 deg instead of 14 at 1.7 / 2.9 (2026-12-22, the slow temple test, same matches). On
+    hololens_room with SIFT they part too, the other way round for the focal length: 3 of 265
+    pairs, calibration focal 0.90 (pycolmap) against 1.09 (chordal), truth 0.92. The threshold and
+    the calibration rounds were set and measured with the chordal refinement; changing it is a
+    change of the filter, to be measured as one.
+
+    Nor does it replace the RANSAC over spanning trees: it is a robust local solve from one start
+    (its maximum spanning tree), which finds the orientations nearest that start that most pairs
+    fit, weighted by residual; the filter's test is a different one, the orientations that carry
+    the most inliers among all those the hypotheses reach. (On the graphs above where both agree,
+    pycolmap's solve of all the pairs, without the RANSAC, also drops the same pairs.)"""
     usable = [e for e in edges if e.R is not None]
     if not usable:
         return Consensus({}, [(e.id0, e.id1) for e in edges], [])

@@ -73,3 +73,31 @@ def test_planar_pairs_are_judged_by_their_best_candidate():
     edges = [e for e in edges if (e.id0, e.id1) != (0, 2)] + [good, wrong]
     cons = vg.rotation_consensus(edges, seed=0)
     assert (0, 2) in cons.kept and cons.dropped == [(0, 8)]
+
+
+def test_pycolmap_refinement_agrees_on_ring_graphs():
+    """The consensus refined by pycolmap's rotation averaging (``averaging="pycolmap"``) keeps the
+    pairs that the filter's own chordal averaging (the default) keeps on ring graphs, and its
+    rotations stay near the truth. (Not on the SGFormer temple: rotation_consensus says why.)"""
+    for seed in range(3):
+        R, edges, wrong = ring_graph(seed=seed, num_wrong=50)
+        a = vg.rotation_consensus(edges, seed=0, averaging="pycolmap")
+        b = vg.rotation_consensus(edges, seed=0)
+        assert set(a.kept) == set(b.kept) and set(a.dropped) == wrong
+        G = R[0].T @ a.rotations[0]
+        assert max(geo.rotation_error(a.rotations[i], R[i] @ G) for i in R) < 5.0
+
+
+def test_average_rotations_solves_each_component():
+    """pycolmap solves only the largest connected component of a pose graph; average_rotations
+    solves each, and a node without edges keeps its start."""
+    R, edges, _ = ring_graph(seed=0, num_wrong=0)
+    R2, edges2, _ = ring_graph(seed=1, num_wrong=0)
+    edges = edges + [vg.Edge(e.id0 + 100, e.id1 + 100, e.inliers, e.R) for e in edges2]
+    nodes = sorted({e.id0 for e in edges} | {e.id1 for e in edges}) + [500]
+    init = {n: np.eye(3) for n in nodes}
+    rot = vg.average_rotations(nodes, edges, init)
+    for truth, off in ((R, 0), (R2, 100)):
+        G = truth[0].T @ rot[off]
+        assert max(geo.rotation_error(rot[i + off], truth[i] @ G) for i in truth) < 5.0
+    np.testing.assert_array_equal(rot[500], np.eye(3))
