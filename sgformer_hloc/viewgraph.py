@@ -312,8 +312,8 @@ def rotation_consensus(edges: Sequence[Edge], threshold_deg: float = THRESHOLD_D
     calibration mapping then sees other pairs, its focal comes out 2.23 instead of 2.43 (the truth:
     2.37), 5 of the 120 pairs end on the other side, and the model registers 11 of 16 views at 2.3
     / 4.5 deg instead of 14 at 1.7 / 2.9 (2026-12-22, the slow temple test, same matches). On
-    hololens_room with SIFT they part too, the other way round for the focal length: 3 of 265
-    pairs, calibration focal 0.90 (pycolmap) against 1.09 (chordal), truth 0.92. The threshold and
+    hololens_room with SIFT they part too, the other way round for the focal length: 264 against
+    261 of 265 pairs kept, calibration focal 0.90 (pycolmap) against 1.09 (chordal), truth 0.92. The threshold and
     the calibration rounds were set and measured with the chordal refinement; changing it is a
     change of the filter, to be measured as one.
 

@@ -2,7 +2,7 @@
 the next run (dense matching, HDF5 files, checkpoints, ``resize_max``, ``match_pair``).
 
 Each test reproduces one case that a hostile user found (the reconstruct cases are in
-``tests/test_pipeline_reconstruct.py``).
+``tests/test_reconstruct_model_check.py``).
 """
 
 from __future__ import annotations
