@@ -411,10 +411,9 @@ def _model_key(rec: pycolmap.Reconstruction) -> tuple[int, int]:
     return rec.num_reg_images(), rec.num_points3D()
 
 
-def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_images: int,
-                        seed: int = 0, max_attempts: int = 3, num_threads: int = 1,
-                        options: Mapping | None = None) -> tuple[pycolmap.Reconstruction, list[dict]]:
-    """Mapping with retries over initial pairs; returns the largest model and the attempts."""
+def _start_mapping(sfm_dir: Path, database: Path) -> tuple[Path, list]:
+    """What both mappers start with: an empty ``models`` folder and the verified pairs (none: the
+    error that the images do not overlap)."""
     models_dir = sfm_dir / "models"
     if models_dir.exists():
         shutil.rmtree(models_dir)
@@ -424,6 +423,14 @@ def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_imag
     if not candidates:
         raise ReconstructionError(f"No image pair survived geometric verification ({database}): the "
                                   "images do not overlap enough, or the matcher found too few matches")
+    return models_dir, candidates
+
+
+def incremental_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_images: int,
+                        seed: int = 0, max_attempts: int = 3, num_threads: int = 1,
+                        options: Mapping | None = None) -> tuple[pycolmap.Reconstruction, list[dict]]:
+    """Mapping with retries over initial pairs; returns the largest model and the attempts."""
+    models_dir, candidates = _start_mapping(sfm_dir, database)
     best: pycolmap.Reconstruction | None = None
     attempts: list[dict] = []
     tried: set[tuple[int, int]] = set()
@@ -616,17 +623,9 @@ def global_mapping(database: Path, image_dir: Path, sfm_dir: Path, num_images: i
     """pycolmap's global SfM (GLOMAP: ``pycolmap.global_mapping``) on ``database`` as it stands (the
     pair filter's drops included); returns the largest model and one "attempt" record (the same
     record as :func:`incremental_mapping`'s, for the summary)."""
-    models_dir = sfm_dir / "models"
-    if models_dir.exists():
-        shutil.rmtree(models_dir)
+    models_dir, candidates = _start_mapping(sfm_dir, database)
     out_dir = models_dir / "global"
     out_dir.mkdir(parents=True)
-    candidates = verified_pairs(database)
-    logger.info("%d verified pairs (median %d inliers).", len(candidates),
-                int(np.median([c[2] for c in candidates])) if candidates else 0)
-    if not candidates:
-        raise ReconstructionError(f"No image pair survived geometric verification ({database}): the "
-                                  "images do not overlap enough, or the matcher found too few matches")
     opts = global_options(num_images, seed, num_threads, options)
     t0 = time.perf_counter()
     with colmap.quiet_colmap():
