@@ -116,6 +116,20 @@ def test_label_resume_and_dataset(image_folder, tmp_path, one_torch_thread):
     assert len(batch["spv_i_ids"]) > 10
 
 
+def test_label_max_keypoints(image_folder, tmp_path, one_torch_thread):
+    """--max-keypoints bounds the teacher's keypoints, is a setting of the folder, and is absent
+    from folders labelled without it (so that those still match their settings)."""
+    out = tmp_path / "labels"
+    m = T.label([image_folder["folder"]], out, teacher="sift", min_inliers=10, max_keypoints=150)
+    assert m["settings"]["max_keypoints"] == 150
+    assert m["pairs"] and all(e["matches"] <= 150 for e in m["pairs"].values())
+    with pytest.raises(ValueError, match="other settings"):
+        T.label([image_folder["folder"]], out, teacher="sift", min_inliers=10)
+    plain = T.label([image_folder["folder"]], tmp_path / "plain", teacher="sift", min_inliers=10)
+    assert "max_keypoints" not in plain["settings"]
+    assert max(e["matches"] for e in plain["pairs"].values()) > 150
+
+
 def test_reserved_folders_are_refused(tmp_path):
     folder = tmp_path / "hpatches-sequences-release" / "v_x"
     folder.mkdir(parents=True)

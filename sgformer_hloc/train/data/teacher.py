@@ -86,8 +86,13 @@ def verify(k0: np.ndarray, k1: np.ndarray, threshold: float, seed: int = 0) -> n
 
 def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg", window: int | None = None,
           resize_max: int = 1024, ransac_px: float = 1.0, min_inliers: int = 60, min_ratio: float = 0.3,
-          max_pairs_per_folder: int | None = None) -> dict[str, Any]:
-    """Label every pair of every folder in ``images`` with ``teacher``; returns the manifest."""
+          max_pairs_per_folder: int | None = None, max_keypoints: int | None = None) -> dict[str, Any]:
+    """Label every pair of every folder in ``images`` with ``teacher``; returns the manifest.
+
+    ``max_keypoints`` (default: the teacher's own, 2048) bounds the teacher's keypoints per image:
+    LightGlue's attention grows with its square, so 1024 at ``resize_max`` 640 labels a pair about
+    four times faster on a CPU than 2048 at 1024, still with far more correspondences than a
+    320 px training image has coarse cells."""
     from ... import matchers
 
     out = Path(out)
@@ -100,10 +105,13 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
     manifest_path = out / "manifest.json"
     settings = {"teacher": teacher, "resize_max": resize_max, "ransac_px": ransac_px, "min_inliers": min_inliers,
                 "min_ratio": min_ratio, "window": window, "format": LABEL_FORMAT}
+    if max_keypoints is not None:  # only when set, so that label folders made before it still match
+        settings["max_keypoints"] = int(max_keypoints)
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
     if manifest and manifest.get("settings") != settings:
         raise ValueError(f"{out} holds labels made with other settings ({manifest.get('settings')}); use another --out")
-    matcher = matchers.load(teacher, resize_max=resize_max)
+    matcher = matchers.load(teacher, resize_max=resize_max,
+                            **({} if max_keypoints is None else {"max_keypoints": int(max_keypoints)}))
     manifest.update(settings=settings, teacher_weights_sha256=matcher.weights_sha256)
     manifest.setdefault("pairs", {})
     manifest.setdefault("rejected", {})
@@ -200,12 +208,14 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--min-inliers", type=int, default=60, help="pairs with fewer verified matches are rejected")
     parser.add_argument("--min-ratio", type=float, default=0.3, help="minimum inlier ratio of a kept pair")
     parser.add_argument("--max-pairs-per-folder", type=int, default=None, help="cap per folder (default: none)")
+    parser.add_argument("--max-keypoints", type=int, default=None,
+                        help="teacher keypoints per image (default: the teacher's own, 2048)")
     parser.add_argument("--quiet", action="store_true", help="warnings only")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     return label(args.images, args.out, args.teacher, args.window, args.resize_max, args.ransac_px,
-                 args.min_inliers, args.min_ratio, args.max_pairs_per_folder)
+                 args.min_inliers, args.min_ratio, args.max_pairs_per_folder, args.max_keypoints)
 
 
 if __name__ == "__main__":
