@@ -125,8 +125,13 @@ def test_label_max_keypoints(image_folder, tmp_path, one_torch_thread):
     assert m["pairs"] and all(e["matches"] <= 150 for e in m["pairs"].values())
     with pytest.raises(ValueError, match="other settings"):
         T.label([image_folder["folder"]], out, teacher="sift", min_inliers=10)
+    # the window only chooses the pairs: a wider one extends a folder instead of being refused
+    near = T.label([image_folder["folder"]], tmp_path / "plain", teacher="sift", min_inliers=10, window=1)
+    assert len(near["pairs"]) + len(near["rejected"]) == 2 and "max_keypoints" not in near["settings"]
     plain = T.label([image_folder["folder"]], tmp_path / "plain", teacher="sift", min_inliers=10)
-    assert "max_keypoints" not in plain["settings"]
+    assert len(plain["pairs"]) + len(plain["rejected"]) == 3
+    assert [r["window"] for r in plain["runs"]] == [1, None]
+    assert all(plain["pairs"][k] == e for k, e in near["pairs"].items())  # the first run's labels kept
     assert max(e["matches"] for e in plain["pairs"].values()) > 150
 
 

@@ -4,7 +4,8 @@
 # v3_mv_tiny_cpu). Same steps, seed and schedule as the control. The labels (MODEL_CARD.md names
 # every scene, its source, licence and how its photos were extracted):
 #     python -m sgformer_hloc.train.data.teacher --teacher aliked_lg --resize-max 640 --max-keypoints 1024 \
-#         --window 10 --out runs/teacher_labels_2k --images ../shared/data/phototourism_samples TRAIN/*/images
+#         --out runs/teacher_labels_2k --window 10 --images SEQUENCES... (then, all pairs: --images SMALL_SCENES...)
+#   (the exact folders of each call are in MODEL_CARD.md; a rerun with more folders extends the labels)
 #
 #   python -m sgformer_hloc.train --config v3_teacher2k_tiny_cpu      # -> runs/v3_teacher2k_tiny_cpu/final.pt
 base: v3_mvctl_tiny_cpu

@@ -10,7 +10,10 @@ Two steps, so that the slow teacher runs once:
    ``--min-inliers`` of them with an inlier ratio of at least ``--min-ratio``; only the inliers are
    stored. One ``.npz`` per pair (keypoints in original pixels, hloc frame) and ``manifest.json``
    (teacher spec, its weights sha256, settings, every pair's counts, rejected pairs with why).
-   Files are written atomically; a rerun skips the pairs already labelled (or rejected).
+   Files are written atomically; a rerun skips the pairs already labelled (or rejected), and a
+   rerun with more folders or another ``--window`` extends the folder: the window only chooses
+   which pairs are tried (a pair's label does not depend on it), so it is recorded per run
+   (``manifest["runs"]``), while the teacher and verification settings must match.
 2. **Train** (``{type: teacher, labels: LABELS, img_resize: 320}`` in ``data.train``):
    :class:`TeacherPairs` resizes both images (longest side ``img_resize``, sides floored to ``df``,
    zero-padded bottom-right to an ``img_resize`` square with masks, so that the two images of a pair,
@@ -104,15 +107,20 @@ def label(images: Sequence[str | Path], out: str | Path, teacher: str = "disk_lg
         check_not_reserved(f)
     manifest_path = out / "manifest.json"
     settings = {"teacher": teacher, "resize_max": resize_max, "ransac_px": ransac_px, "min_inliers": min_inliers,
-                "min_ratio": min_ratio, "window": window, "format": LABEL_FORMAT}
+                "min_ratio": min_ratio, "format": LABEL_FORMAT}
     if max_keypoints is not None:  # only when set, so that label folders made before it still match
         settings["max_keypoints"] = int(max_keypoints)
     manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else {}
-    if manifest and manifest.get("settings") != settings:
-        raise ValueError(f"{out} holds labels made with other settings ({manifest.get('settings')}); use another --out")
+    if manifest:  # folders written before the window left the settings carry it there
+        old = dict(manifest.get("settings") or {})
+        if "window" in old:
+            manifest.setdefault("runs", []).insert(0, {"folders": None, "window": old.pop("window")})
+        if old != settings:
+            raise ValueError(f"{out} holds labels made with other settings ({old}); use another --out")
     matcher = matchers.load(teacher, resize_max=resize_max,
                             **({} if max_keypoints is None else {"max_keypoints": int(max_keypoints)}))
     manifest.update(settings=settings, teacher_weights_sha256=matcher.weights_sha256)
+    manifest.setdefault("runs", []).append({"folders": [str(f.resolve()) for f in folders], "window": window})
     manifest.setdefault("pairs", {})
     manifest.setdefault("rejected", {})
     todo = []
