@@ -135,6 +135,16 @@ def test_label_max_keypoints(image_folder, tmp_path, one_torch_thread):
     assert max(e["matches"] for e in plain["pairs"].values()) > 150
 
 
+def test_a_failing_ransac_rejects_the_pair(monkeypatch):
+    """OpenCV's USAC can raise instead of returning no model: the pair is rejected, the run goes on."""
+    def fail(*args, **kwargs):
+        raise cv2.error("(-215:Assertion failed) !model.empty() in function 'setModelParameters'")
+
+    monkeypatch.setattr(T.cv2, "findFundamentalMat", fail)
+    k = np.random.default_rng(0).uniform(0, 100, (50, 2))
+    assert not T.verify(k, k + 1.0, 1.0).any()
+
+
 def test_reserved_folders_are_refused(tmp_path):
     folder = tmp_path / "hpatches-sequences-release" / "v_x"
     folder.mkdir(parents=True)

@@ -80,8 +80,11 @@ def verify(k0: np.ndarray, k1: np.ndarray, threshold: float, seed: int = 0) -> n
     if len(k0) < 8:
         return np.zeros(len(k0), bool)
     cv2.setRNGSeed(seed)
-    F, mask = cv2.findFundamentalMat(k0.astype(np.float64), k1.astype(np.float64), cv2.USAC_MAGSAC, threshold,
-                                     0.9999, 10000)
+    try:
+        F, mask = cv2.findFundamentalMat(k0.astype(np.float64), k1.astype(np.float64), cv2.USAC_MAGSAC, threshold,
+                                         0.9999, 10000)
+    except cv2.error:  # OpenCV 5's USAC can fail an assertion on some match sets (seen on an LLFF pair): no model
+        return np.zeros(len(k0), bool)
     if F is None or mask is None:
         return np.zeros(len(k0), bool)
     return mask.ravel().astype(bool)
