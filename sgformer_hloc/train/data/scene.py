@@ -1,0 +1,115 @@
+"""One scene's photos, from a folder the user already has, ready for the teacher labeller.
+
+``python -m sgformer_hloc.train.data.scene --from CLONE/images --out TRAIN/SCENE [--every K] [--max-side 1600] [--order exif]``
+
+The source is an image folder of a cloned repository (a photogrammetry sample set, a video's
+frames); nothing is downloaded. The photos go to ``OUT/images`` and a ``OUT/SOURCE.txt`` says what
+was done, so that :mod:`.teacher` labels the pairs of ``OUT/images`` and a new machine rebuilds the
+same folder with the same command:
+
+- ``--every K``: every K-th image in name order (video frames: K times the baseline, 1/K the pairs);
+- ``--max-side S``: decoded (JPEG EXIF orientation applied), scaled to a longest side of at most S
+  with ``cv2.INTER_AREA`` and written as JPEG quality 95 (a 12-megapixel drone photo is decoded once
+  here instead of at every training sample); without it the files are copied byte for byte;
+- ``--order exif``: images renamed ``NNN_<name>`` in the order of the first EXIF date of each
+  file (phone photos named by UUID come out in capture order, so that ``--window`` pairs
+  neighbours); files without one come first, in name order.
+
+Reserved evaluation sets are refused by name (:func:`.collect.reserved_reason`), and so are this
+project's pose sets (:data:`.teacher.EVALUATION_SETS`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+from .collect import read_color, reserved_reason, resize_long_side, write_jpeg
+from .homography import list_images
+
+logger = logging.getLogger(__name__)
+
+#: an EXIF date ("YYYY:MM:DD HH:MM:SS"), searched in a file's first bytes
+EXIF_DATE = re.compile(rb"(\d{4}:\d\d:\d\d \d\d:\d\d:\d\d)")
+EXIF_BYTES = 65536
+
+
+def exif_date(path: Path) -> str | None:
+    """The first EXIF date string in ``path``'s first 64 kB (the APP1 block of a JPEG), or None."""
+    with open(path, "rb") as f:
+        m = EXIF_DATE.search(f.read(EXIF_BYTES))
+    return m.group(1).decode() if m else None
+
+
+def prepare_scene(source: str | Path, out: str | Path, every: int = 1, max_side: int | None = None,
+                  order: str = "name", note: str = "") -> dict[str, Any]:
+    """Copy (or resize) the images of ``source`` into ``out/images``; returns what was written.
+
+    Reruns skip images already there, so an interrupted run resumes."""
+    from .teacher import EVALUATION_SETS
+
+    source, out = Path(source), Path(out)
+    if not source.is_dir():
+        raise FileNotFoundError(f"Image folder not found: {source}")
+    reason = reserved_reason(source.resolve(), exclude=EVALUATION_SETS)
+    if reason:
+        raise ValueError(f"{source}: {reason}: reserved for evaluation, never used for training")
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, not {every}")
+    if order not in ("name", "exif"):
+        raise ValueError(f"order must be 'name' or 'exif', not {order!r}")
+    files = list_images(source)[::every]
+    if order == "exif":
+        dated = [(exif_date(p), p) for p in files]
+        files = [p for _, p in sorted(dated, key=lambda d: (d[0] or "", d[1]))]
+    images = out / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    written = []
+    for i, src in enumerate(files):
+        name = src.relative_to(source).as_posix().replace("/", "_")
+        name = f"{i:03d}_{name}" if order == "exif" else name
+        dst = images / (Path(name).with_suffix(".jpg").name if max_side else name)
+        written.append(dst.name)
+        if dst.exists():
+            continue
+        if max_side:
+            image, _ = read_color(src)
+            write_jpeg(dst, resize_long_side(image, max_side))
+        else:
+            shutil.copyfile(src, dst)
+    steps = [f"{len(files)} images of {source}" + (f" ({note})" if note else "")]
+    if every > 1:
+        steps.append(f"every {every}th in name order")
+    if max_side:
+        steps.append(f"longest side <= {max_side} px (cv2.INTER_AREA, JPEG 95)")
+    if order == "exif":
+        steps.append("renamed NNN_<name> in EXIF date order")
+    (out / "SOURCE.txt").write_text(", ".join(steps) + "\n")
+    logger.info("%s: %d images in %s", out.name, len(written), images)
+    return {"images": written, "source": str(source), "every": every, "max_side": max_side, "order": order}
+
+
+def cli(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(prog="python -m sgformer_hloc.train.data.scene",
+                                     description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--from", dest="source", type=Path, required=True,
+                        help="image folder of one scene (e.g. a cloned repository's images/)")
+    parser.add_argument("--out", type=Path, required=True, help="scene folder: OUT/images and OUT/SOURCE.txt")
+    parser.add_argument("--every", type=int, default=1, help="keep every K-th image in name order")
+    parser.add_argument("--max-side", type=int, default=None,
+                        help="longest side in px; the images are re-encoded as JPEG (default: copied as they are)")
+    parser.add_argument("--order", choices=("name", "exif"), default="name",
+                        help="'exif': rename NNN_<name> in EXIF date order")
+    parser.add_argument("--note", default="", help="where the folder comes from (repository @ commit), for SOURCE.txt")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return prepare_scene(args.source, args.out, args.every, args.max_side, args.order, args.note)
+
+
+if __name__ == "__main__":
+    cli()
