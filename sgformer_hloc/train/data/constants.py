@@ -16,4 +16,8 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".bmp", ".tif", ".tiff", ".
 #: the other kinds of pair
 MAX_CORR = 2048
 
-__all__ = ["IMAGE_EXTENSIONS", "MAX_CORR"]
+#: this project's real pose sets (benchmarks/accuracy.py), refused by the training-data tools beside
+#: collect's RESERVED_NAMES (``teacher.EVALUATION_SETS`` names the same tuple)
+EVALUATION_SETS = ("middlebury_temple", "maupertuis", "megadepth_sample")
+
+__all__ = ["IMAGE_EXTENSIONS", "MAX_CORR", "EVALUATION_SETS"]

@@ -16,7 +16,7 @@ same folder with the same command:
   neighbours); files without one come first, in name order.
 
 Reserved evaluation sets are refused by name (:func:`.collect.reserved_reason`), and so are this
-project's pose sets (:data:`.teacher.EVALUATION_SETS`).
+project's pose sets (:data:`.constants.EVALUATION_SETS`).
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from ... import io as hio
 from .collect import read_color, reserved_reason, resize_long_side, write_jpeg
+from .constants import EVALUATION_SETS
 from .homography import list_images
 
 logger = logging.getLogger(__name__)
@@ -50,8 +52,6 @@ def prepare_scene(source: str | Path, out: str | Path, every: int = 1, max_side:
     """Copy (or resize) the images of ``source`` into ``out/images``; returns what was written.
 
     Reruns skip images already there, so an interrupted run resumes."""
-    from .teacher import EVALUATION_SETS
-
     source, out = Path(source), Path(out)
     if not source.is_dir():
         raise FileNotFoundError(f"Image folder not found: {source}")
@@ -79,11 +79,12 @@ def prepare_scene(source: str | Path, out: str | Path, every: int = 1, max_side:
         if max_side:
             image, _ = read_color(src)
             write_jpeg(dst, resize_long_side(image, max_side))
-        else:
-            shutil.copyfile(src, dst)
+        else:  # through a temporary file, so that an interrupted copy is never taken for a done one
+            with hio.atomic_path(dst) as tmp:
+                shutil.copyfile(src, tmp)
     steps = [f"{len(files)} images of {source}" + (f" ({note})" if note else "")]
     if every > 1:
-        steps.append(f"every {every}th in name order")
+        steps.append(f"1 in {every} in name order")
     if max_side:
         steps.append(f"longest side <= {max_side} px (cv2.INTER_AREA, JPEG 95)")
     if order == "exif":

@@ -46,14 +46,12 @@ from ...images import RESIZE_MAX_HELP, parse_resize_max, read_image
 from ..supervision import INVALID_COORD as INVALID
 from .collect import reserved_reason
 from .common import PairDataset, read_gray, resize_pad
-from .constants import MAX_CORR
+from .constants import EVALUATION_SETS, MAX_CORR
 from .homography import list_images
 from ...progress import progress
 
 logger = logging.getLogger(__name__)
 
-#: this project's real pose sets (benchmarks/accuracy.py), refused beside collect's RESERVED_NAMES
-EVALUATION_SETS = ("middlebury_temple", "maupertuis", "megadepth_sample")
 LABEL_FORMAT = 1
 
 
