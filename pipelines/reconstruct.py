@@ -23,7 +23,9 @@ Steps:
    relative rotations of all verified pairs are checked against each other (RANSAC over spanning
    trees of the view graph, inlier-weighted, then rotation averaging), and the pairs that disagree
    with the consensus by more than 20 deg are dropped before mapping. Without EXIF, the focal length
-   for these rotations is the median of a first mapping's (>= 3 images). Planar pairs are not judged.
+   for these rotations is the median of a first mapping's (>= 3 images), refined by a second one
+   on the pairs a first filter keeps; each round's result is kept in ``calibration.json``.
+   Planar pairs are not judged.
 4. **Mapping** (``--mapper incremental``, default): ``pycolmap.incremental_mapping`` with
    ``num_threads=1`` and the seed everywhere (mapper, triangulator), so the same input gives the
    same model. If the largest model misses images, mapping is retried from other initial pairs
@@ -67,8 +69,8 @@ upside-down view. ``--rotation-tta`` runs every pair twice, with image 1 upright
 180 deg, keeps the orientation with more matches and rotates its keypoints back (doubles the
 matching time). SIFT is rotation invariant and needs nothing.
 
-Reruns reuse the matches (per pair) and the mapping result when the inputs did not change, unless
-``--overwrite``.
+Reruns reuse the matches (per pair), the pair filter's calibration rounds (for either mapper) and
+the mapping result when their inputs did not change, unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -690,9 +692,37 @@ def _calibration_focal(database: Path, image_dir: Path, work: Path, num_images: 
         shutil.rmtree(work, ignore_errors=True)
 
 
+#: the pair filter's calibration rounds, kept beside the database (see :func:`filter_pairs`)
+CALIBRATION_FILE = "calibration.json"
+
+
+def calibration_key(verified: viewgraph.Verified, options: Mapping) -> str:
+    """A digest of everything a calibration mapping reads: the cameras, keypoints and verified
+    inlier matches of the database (before the filter) and the mapping ``options``."""
+    h = hashlib.sha256(json.dumps(hio.jsonable(options), sort_keys=True).encode())
+    for cid, c in sorted(verified.cameras.items()):
+        h.update(f"camera {cid} {c.model.name} {c.width} {c.height} {c.has_prior_focal_length}".encode())
+        h.update(np.asarray(c.params, np.float64).tobytes())
+    for i, kp in sorted(verified.keypoints.items()):
+        h.update(f"image {i} {verified.images[i]} {verified.names[i]}".encode())
+        h.update(np.ascontiguousarray(kp, np.float64).tobytes())
+    for a, b, g in sorted(verified.geoms, key=lambda t: t[:2]):
+        h.update(f"pair {a} {b} {int(g.config)}".encode())
+        h.update(np.ascontiguousarray(g.inlier_matches, np.int64).tobytes())
+    return h.hexdigest()
+
+
+def _cached_rounds(path: Path, key: str) -> list[float | None]:
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return []
+    return list(saved.get("rounds", [])) if saved.get("key") == key else []
+
+
 def filter_pairs(database: Path, verified: viewgraph.Verified, image_dir: Path, sfm_dir: Path,
                  num_images: int, seed: int = 0, num_threads: int = 1,
-                 mapper: Mapping | None = None) -> dict:
+                 mapper: Mapping | None = None, reuse: bool = True) -> dict:
     """The rotation-consensus pair filter (:mod:`sgformer_hloc.viewgraph`): drops, in the database,
     the verified pairs whose relative rotation disagrees with the consensus of the view graph.
 
@@ -700,34 +730,56 @@ def filter_pairs(database: Path, verified: viewgraph.Verified, image_dir: Path, 
     mapping's (one attempt on all pairs), then, refined, of a second mapping on the pairs that a
     first filter kept (a folded first model can be far off: rendered symmetric object, 1.61 against
     the true 1.07 x the longest side). A mapping of fewer than 3 images leaves COLMAP's prior
-    (1.2 x the longest side). The mappings run on copies of the database and are thrown away."""
+    (1.2 x the longest side). The mappings run on copies of the database and are thrown away; each
+    round's focal ratio is kept in ``sfm_dir/calibration.json`` under :func:`calibration_key`, so
+    that a rerun after an interruption, or with the other ``--mapper`` on the same outputs (the
+    calibration mappings are incremental whatever the mapper), does not map again (dense matches
+    of 75 drone photos: 42 minutes a round at one thread); ``reuse=False`` (``--overwrite``) maps anew.
+
+    Why not pycolmap's ``calibrate_view_graph`` (focal lengths from the pairs' fundamental
+    matrices, no mapping): it is far off where the filter is needed. Middlebury temple (SIFT, 29
+    pairs): 1.08 x the longest side against the true 2.37 (the mappings: 2.38), and 12 of the 29
+    pairs invalidated; caliterra_drone (SIFT, 750 pairs of nadir photos of near-flat ground, most
+    of them planar): it calibrates on 144 pairs and leaves the prior 1.2, where the SIFT model's
+    focal is 0.754 (2026-12-24). A narrow field of view or a flat scene leaves a fundamental
+    matrix little to say about the focal length; bundle adjustment over many views does not."""
     t0 = time.perf_counter()
     focal_ratio, source = None, "database cameras (EXIF or --camera-params)"
-    rounds = []
+    rounds: list[float | None] = []
+    reused = 0
     if any(not c.has_prior_focal_length for c in verified.cameras.values()):
         source = "COLMAP's prior (no first model of >= 3 images)"
         work = sfm_dir / "calibration"
-        work.mkdir(parents=True, exist_ok=True)
-        copy = work / "database.db"
+        cache = sfm_dir / CALIBRATION_FILE
+        key = calibration_key(verified, {"filter": viewgraph.VERSION, "pycolmap": pycolmap.__version__,
+                                         "mapping": incremental_options(num_images, seed, num_threads, mapper)})
+        rounds = _cached_rounds(cache, key)[:2] if reuse else []
+        reused = len(rounds)
         for k in range(2):
-            shutil.copyfile(database, copy)
-            if k == 1:  # the second mapping sees only the pairs the first focal length keeps
-                edges = viewgraph.relative_rotations(verified, focal_ratio=focal_ratio, seed=seed)
-                viewgraph.drop_pairs(copy, viewgraph.rotation_consensus(edges, seed=seed).dropped)
-            ratio = _calibration_focal(copy, image_dir, work / "model", num_images, seed, num_threads,
-                                       mapper)
-            rounds.append(ratio)
-            if ratio is None:
+            if k == len(rounds):
+                work.mkdir(parents=True, exist_ok=True)
+                copy = work / "database.db"
+                shutil.copyfile(database, copy)
+                if k == 1:  # the second mapping sees only the pairs the first focal length keeps
+                    edges = viewgraph.relative_rotations(verified, focal_ratio=focal_ratio, seed=seed)
+                    viewgraph.drop_pairs(copy, viewgraph.rotation_consensus(edges, seed=seed).dropped)
+                rounds.append(_calibration_focal(copy, image_dir, work / "model", num_images, seed,
+                                                 num_threads, mapper))
+                hio.write_json_atomic(cache, {"key": key, "rounds": rounds})
+            if rounds[k] is None:
                 break
-            focal_ratio, source = ratio, ("first mapping (median)" if k == 0
-                                          else "second mapping, on the first filter's pairs (median)")
+            focal_ratio, source = rounds[k], ("first mapping (median)" if k == 0
+                                              else "second mapping, on the first filter's pairs (median)")
         shutil.rmtree(work, ignore_errors=True)
+        if reused:
+            logger.info("Pair filter: %d calibration round(s) reused from %s.", reused, cache)
     edges = viewgraph.relative_rotations(verified, focal_ratio=focal_ratio, seed=seed)
     cons = viewgraph.rotation_consensus(edges, seed=seed)
     viewgraph.drop_pairs(database, cons.dropped)
     name = verified.names
     info = {"method": "rotations", "threshold_deg": viewgraph.THRESHOLD_DEG,
             "focal_ratio": focal_ratio, "focal_source": source, "focal_rounds": rounds,
+            "focal_rounds_reused": reused,
             "pairs_verified": len(edges), "pairs_kept": len(cons.kept), "pairs_dropped": len(cons.dropped),
             "dropped": sorted([name[a], name[b]] for a, b in cons.dropped),
             "seconds": time.perf_counter() - t0}
@@ -902,7 +954,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
         t0 = time.perf_counter()
         if pair_filter == "rotations":
             filtered = filter_pairs(database, verified, image_dir, sfm_dir, len(names), seed,
-                                    num_threads, filter_mapper)
+                                    num_threads, filter_mapper, reuse=not overwrite)
         phases["pair_filter"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         if mapper_type == "incremental":
@@ -1012,7 +1064,7 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--reference", type=Path, default=None,
                         help="reference cameras: a COLMAP model folder, a Middlebury *_par.txt, or a posed "
                              "scene's cameras.txt (or its folder); camera errors after similarity alignment")
-    parser.add_argument("--overwrite", action="store_true", help="recompute matches and the model")
+    parser.add_argument("--overwrite", action="store_true", help="recompute matches, the pair filter's calibration and the model")
     jobs.add_logging_arguments(parser)
     args = jobs.parse_job_args(parser, argv)
 

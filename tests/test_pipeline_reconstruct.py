@@ -288,6 +288,22 @@ def test_global_mapping_registers_all_and_is_deterministic(photos, tmp_path):
     # another mapper is another model: not reused
     c = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="incremental")
     assert not c["reused"] and c["mapper"] == "incremental" and c["inputs"]["mapping"]["method"] == "incremental"
+    # ... but the same calibration of the pair filter (no EXIF: its mappings are incremental
+    # whatever the mapper): reused from calibration.json, as is a round left by an interrupted run
+    rounds = a["pair_filter"]["focal_rounds"]
+    assert len(rounds) == 2 and a["pair_filter"]["focal_rounds_reused"] == 0
+    assert c["pair_filter"]["focal_rounds"] == rounds and c["pair_filter"]["focal_rounds_reused"] == 2
+    cache = tmp_path / "g1" / Rc.CALIBRATION_FILE
+    saved = json.loads(cache.read_text())
+    cache.write_text(json.dumps({**saved, "rounds": rounds[:1]}))
+    (tmp_path / "g1" / "summary.json").unlink()  # interrupted after the first round
+    d = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="global")
+    assert d["pair_filter"]["focal_rounds"] == rounds and d["pair_filter"]["focal_rounds_reused"] == 1
+    assert d["registered"] == a["registered"] and d["num_points3D"] == a["num_points3D"]
+    for changed in ({**saved, "key": "other input"}, saved):  # another input, or --overwrite: anew
+        cache.write_text(json.dumps(changed))
+        e = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="incremental", overwrite=True)
+        assert e["pair_filter"]["focal_rounds"] == rounds and e["pair_filter"]["focal_rounds_reused"] == 0
     with pytest.raises(Rc.ReconstructionError, match="--mapper"):
         Rc.main(photos["images"], tmp_path / "g3", matcher="sift", mapper_type="hierarchical")
 
