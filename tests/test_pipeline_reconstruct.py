@@ -300,9 +300,11 @@ def test_global_mapping_registers_all_and_is_deterministic(photos, tmp_path):
     d = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="global")
     assert d["pair_filter"]["focal_rounds"] == rounds and d["pair_filter"]["focal_rounds_reused"] == 1
     assert d["registered"] == a["registered"] and d["num_points3D"] == a["num_points3D"]
-    for changed in ({**saved, "key": "other input"}, saved):  # another input, or --overwrite: anew
+    for changed, overwrite in (({**saved, "key": "other input"}, False), (saved, True)):  # anew
         cache.write_text(json.dumps(changed))
-        e = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="incremental", overwrite=True)
+        e = Rc.main(photos["images"], tmp_path / "g1", matcher="sift", mapper_type="incremental",
+                    overwrite=overwrite)
+        assert not e["reused"]
         assert e["pair_filter"]["focal_rounds"] == rounds and e["pair_filter"]["focal_rounds_reused"] == 0
     with pytest.raises(Rc.ReconstructionError, match="--mapper"):
         Rc.main(photos["images"], tmp_path / "g3", matcher="sift", mapper_type="hierarchical")
