@@ -114,6 +114,8 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
         warnings.warn("SGFormer built with random weights (weights=None): matches are meaningless "
                       "until it is trained.", stacklevel=2)
         model = SGFormer(make_conf(preset or "outdoor", **overrides))
+        if model.stem is not None:  # a pretrained stem even when SGFormer's parts are random
+            model.stem.load_pretrained()
         return model.eval()
     state, conf, _ = load_checkpoint(weights)
     path = resolve_weights(weights)
@@ -126,6 +128,26 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
         return model_from_state(state, conf, **overrides)
     except (RuntimeError, ValueError, KeyError) as err:
         raise CheckpointError(_misfit(path, state, conf, preset, err)) from None
+
+
+def stem_model_from(weights: str | Path, preset: str, **overrides) -> SGFormer:
+    """A stem preset (``tiny_disk``) whose SGFormer parts come from a checkpoint of the same
+    SGFormer without a stem (``demo.pt``: v2) and whose stem is DISK's published weights; the
+    fusion starts at zero (stem.py), so the result matches as the stem alone does."""
+    state, conf, _ = load_checkpoint(weights)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="SGFormer built with random weights")
+        model = build_model(preset=preset, **overrides)
+    if conf.get("stem"):
+        raise CheckpointError(f"{resolve_weights(weights)} holds a stem already: load it with build_model")
+    own = {k: v for k, v in model.state_dict().items() if not k.startswith(("stem.", "stem_fusion."))}
+    clash = {k: (conf.get(k), model.conf[k]) for k in ARCH_KEYS
+             if k not in ("stem", "fine_scale", "fine_window") and conf.get(k) != model.conf[k]}
+    if clash or set(own) != set(state):
+        raise CheckpointError(f"{resolve_weights(weights)} is not {preset}'s SGFormer without its stem: "
+                              f"{clash or 'other tensors'}")
+    model.load_state_dict(state, strict=False)
+    return model.eval()
 
 
 def _misfit(path: Path, state: dict, conf: dict, preset: str | None, err: Exception) -> str:
@@ -182,4 +204,4 @@ def match_pair(model: SGFormer, image0: np.ndarray, image1: np.ndarray,
 
 
 __all__ = ["SGFormer", "PRESETS", "default_conf", "make_conf", "build_model", "match_pair",
-           "save_checkpoint", "load_checkpoint", "average_checkpoints", "model_from_state", "CheckpointError", "resolve_weights"]
+           "save_checkpoint", "load_checkpoint", "stem_model_from", "average_checkpoints", "model_from_state", "CheckpointError", "resolve_weights"]

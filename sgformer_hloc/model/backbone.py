@@ -250,9 +250,12 @@ class Stage(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.norm = nn.LayerNorm(dim)
 
-    def forward(self, x: Tensor, mask: Tensor | None) -> Tensor:
-        """x (B, C_in, H, W) -> (B, H/2, W/2, C)."""
+    def forward(self, x: Tensor, mask: Tensor | None, inject: Tensor | None = None) -> Tensor:
+        """x (B, C_in, H, W) -> (B, H/2, W/2, C); ``inject`` (B, H/2, W/2, C) is added to the
+        embedding (a stem's features, see stem.py)."""
         x = self.embed(x)
+        if inject is not None:
+            x = x + inject
         for block in self.blocks:
             x = x if mask is None else x * mask[..., None]
             x = block(x, mask)
@@ -352,12 +355,12 @@ class Backbone(nn.Module):
         self.stages = nn.ModuleList(stages)
         self.fpn = FPN(dims, conf["d_coarse"], conf["d_fine"])
 
-    def forward(self, images: Tensor, mask: Tensor | None = None,
-                fine_input: bool = False) -> tuple[Tensor, Tensor]:
+    def forward(self, images: Tensor, mask: Tensor | None = None, fine_input: bool = False,
+                inject: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """images (2B, 1, H, W), H and W multiples of 16; mask (2B, H, W) -> (coarse, fine) maps
-        (``fine_input``: see :meth:`FPN.forward`)."""
+        (``fine_input``: see :meth:`FPN.forward`; ``inject``: added to the 1/8 stage's input)."""
         feats, x = [], images
         for i, stage in enumerate(self.stages):
-            feats.append(stage(x, downsample_mask(mask, 2 ** (i + 1))))
+            feats.append(stage(x, downsample_mask(mask, 2 ** (i + 1)), inject if i == 2 else None))
             x = nchw(feats[-1])
         return self.fpn(*map(nchw, feats), fine_input=fine_input)

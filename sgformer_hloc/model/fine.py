@@ -57,8 +57,7 @@ class FinePreprocess(nn.Module):
         ``windows`` computes the windows from it (inference: the fine map is never made whole).
         """
         b_ids, i_ids, j_ids = data["b_ids"], data["i_ids"], data["j_ids"]
-        c = self.merge_feat.out_features
-        ww = self.window**2
+        c, ww = self.merge_feat.out_features, self.window**2
         if len(b_ids) == 0:
             empty = fine0.new_empty(0, ww, c)
             return empty, empty
@@ -66,6 +65,12 @@ class FinePreprocess(nn.Module):
         cut = gather_windows if head is None else head.windows
         w0 = cut(fine0, b_ids, i_ids, data["hw0_c"][1], self.window, stride)
         w1 = cut(fine1, b_ids, j_ids, data["hw1_c"][1], self.window, stride)
+        return self.merge(w0, w1, coarse0, coarse1, b_ids, i_ids, j_ids)
+
+    def merge(self, w0: Tensor, w1: Tensor, coarse0: Tensor, coarse1: Tensor, b_ids: Tensor,
+              i_ids: Tensor, j_ids: Tensor) -> tuple[Tensor, Tensor]:
+        """Windows (M, w'^2, d_f) each with the coarse feature of their match merged in."""
+        ww = w0.shape[1]
         c_both = self.down_proj(torch.cat([coarse0[b_ids, i_ids], coarse1[b_ids, j_ids]]))
         w_both = torch.cat([w0, w1])
         w_both = self.merge_feat(torch.cat([w_both, c_both[:, None].expand(-1, ww, -1)], dim=-1))

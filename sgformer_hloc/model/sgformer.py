@@ -18,7 +18,8 @@ from torch import Tensor, nn
 
 from .backbone import Backbone, FastInference, downsample_mask
 from .coarse import CoarseMatching
-from .fine import FineMatching, FinePreprocess
+from .fine import FineMatching, FinePreprocess, gather_windows, window_coords
+from .stem import STEMS, DiskStem, StemCache, StemFusion, image_key, pooled, sample_fine
 
 logger = logging.getLogger(__name__)
 
@@ -54,6 +55,11 @@ default_conf: dict = {
     "coarse_block_rows": 256,  # rows of the score matrix per dual-softmax block (cache-sized)
     "max_coarse_tokens": 16384,  # per image: 1024 x 1024 px; beyond: error or downscale
     "oversize": "error",  # "error" | "downscale"
+    # a frozen pretrained stem under the matching (not in the paper; see stem.py): None | "disk"
+    "stem": None,
+    "stem_coarse_temperature": 0.01,  # the stem-alone dual softmax at initialisation
+    "stem_fine_temperature": 0.05,  # the stem-alone window softmax at initialisation
+    "stem_cache_mb": 2048,  # inference: each image's stem map kept for its later pairs (0: off)
 }
 
 PRESETS: dict[str, dict] = {
@@ -68,14 +74,17 @@ PRESETS: dict[str, dict] = {
         "d_fine": 64,
     },
 }
+# tiny's SGFormer over a frozen DISK stem; its fine windows are full-resolution 9 x 9 (stem.py)
+PRESETS["tiny_disk"] = {**PRESETS["tiny"], "preset": "tiny_disk", "stem": "disk", "fine_scale": 1,
+                        "fine_window": 9}
 
 # Keys of speed and memory alone: the current defaults apply, never a checkpoint's stored value.
-RUNTIME_KEYS = ("fast_inference", "compile", "coarse_block_rows")
+RUNTIME_KEYS = ("fast_inference", "compile", "coarse_block_rows", "stem_cache_mb")
 
 # Keys that change the weights; everything else may differ between a checkpoint and its use.
 ARCH_KEYS = ("dims", "heads", "tsa_depths", "attn_layers", "tsa_attention", "tsa_rope", "struct_dim",
              "tsa_mlp_ratio", "mlp_ratio", "d_coarse", "d_fine", "fine_window", "coarse_scale",
-             "fine_scale")
+             "fine_scale", "stem")
 
 
 def make_conf(preset: str = "outdoor", **overrides) -> dict:
@@ -99,8 +108,13 @@ class SGFormer(nn.Module):
         super().__init__()
         self.conf = make_conf(**(conf or {}))
         c = self.conf
-        if c["coarse_scale"] != 8 or c["fine_scale"] != 2:
-            raise ValueError("the backbone produces coarse 1/8 and fine 1/2 features")
+        if c["coarse_scale"] != 8 or c["fine_scale"] != (1 if c["stem"] else 2):
+            raise ValueError("the backbone produces coarse 1/8 and fine 1/2 features (a stem: fine 1/1)")
+        if c["stem"] is not None and c["stem"] not in STEMS:
+            raise ValueError(f"Unknown stem {c['stem']!r}; choose one of {STEMS} or None")
+        self.stem = DiskStem() if c["stem"] else None
+        self.stem_fusion = StemFusion(c) if c["stem"] else None
+        self.stem_cache = StemCache(c["stem_cache_mb"] << 20) if c["stem"] and c["stem_cache_mb"] else None
         self.backbone = Backbone(c)
         self._compile_state: bool | None = None  # decided on the first inference call
         for module in self.backbone.modules():
@@ -143,18 +157,19 @@ class SGFormer(nn.Module):
     def _compiled_parts(self) -> list[nn.Module]:
         return [*self.backbone.stages, self.backbone.fpn]
 
-    def _backbone(self, images: Tensor, mask: Tensor | None, fine_input: bool) -> tuple[Tensor, Tensor]:
+    def _backbone(self, images: Tensor, mask: Tensor | None, fine_input: bool,
+                  inject: Tensor | None = None) -> tuple[Tensor, Tensor]:
         if self.training or not self.compile_backbone():
-            return self.backbone(images, mask, fine_input=fine_input)
+            return self.backbone(images, mask, fine_input=fine_input, inject=inject)
         try:
-            return self.backbone(images, mask, fine_input=fine_input)
+            return self.backbone(images, mask, fine_input=fine_input, inject=inject)
         except Exception as err:  # inductor / compiler failure: eager from now on
             logger.warning("torch.compile failed (%s: %s): running eager.", type(err).__name__,
                            str(err).splitlines()[0] if str(err) else "")
             for module in self._compiled_parts():
                 module._compiled_call_impl = None
             self._compile_state = False
-            return self.backbone(images, mask, fine_input=fine_input)
+            return self.backbone(images, mask, fine_input=fine_input, inject=inject)
 
     def _check_size(self, h: int, w: int) -> float:
         """Returns the downscale factor (1 if none) for an (h, w) input, or raises."""
@@ -194,12 +209,19 @@ class SGFormer(nn.Module):
             mask = torch.cat([F.pad(full(mask0, h0, w0), (0, wp - w0, 0, hp - h0)),
                               F.pad(full(mask1, h1, w1), (0, wp - w1, 0, hp - h1))])
         # inference: the fine map is computed only in the windows that the matches read
-        sparse_fine = self.conf["fast_inference"] and not torch.is_grad_enabled()
-        coarse, fine = self._backbone(images, mask, sparse_fine)
+        sparse_fine = self.conf["fast_inference"] and not torch.is_grad_enabled() and self.stem is None
+        stem = p = inject = None
+        if self.stem is not None:
+            stem = torch.cat([self._stem_map(data, i, img, hp, wp) for i, img in enumerate((img0, img1))])
+            p = pooled(stem, self.conf["coarse_scale"])
+            inject = self.stem_fusion.stage3_input(p)
+        coarse, fine = self._backbone(images, mask, sparse_fine, inject)
         hc, wc = coarse.shape[-2:]
-        data.update(hw0_i=(h0, w0), hw1_i=(h1, w1), hw0_c=(hc, wc), hw1_c=(hc, wc),
-                    hw0_f=tuple(fine.shape[-2:]), hw1_f=tuple(fine.shape[-2:]))
-        c0, c1 = coarse.flatten(2).transpose(1, 2).chunk(2)
+        hw_f = tuple(fine.shape[-2:]) if stem is None else (hp, wp)
+        data.update(hw0_i=(h0, w0), hw1_i=(h1, w1), hw0_c=(hc, wc), hw1_c=(hc, wc), hw0_f=hw_f, hw1_f=hw_f)
+        c0, c1 = tokens = coarse.flatten(2).transpose(1, 2).chunk(2)
+        if stem is not None:
+            c0, c1 = self.stem_fusion.coarse(p.flatten(2).transpose(1, 2), coarse.flatten(2).transpose(1, 2)).chunk(2)
         mc0 = mc1 = None
         if mask is not None:
             mc0, mc1 = downsample_mask(mask, 8).flatten(1).chunk(2)
@@ -208,8 +230,11 @@ class SGFormer(nn.Module):
             data.update(feat_c0=c0, feat_c1=c1)
         self.coarse_matching(c0, c1, data, mc0, mc1, all_rows=return_heatmaps)
         f0, f1 = fine.chunk(2)
-        win0, win1 = self.fine_preprocess(f0, f1, c0, c1, data,
-                                          self.backbone.fpn.out1 if sparse_fine else None)
+        if stem is None:
+            win0, win1 = self.fine_preprocess(f0, f1, c0, c1, data,
+                                              self.backbone.fpn.out1 if sparse_fine else None)
+        else:
+            win0, win1 = self._stem_windows(stem.chunk(2), (f0, f1), tokens, data)
         self.fine_matching(win0, win1, data)
         pred = ~data["gt_mask"]
         out = {"keypoints0": data["mkpts0_f"][pred], "keypoints1": data["mkpts1_f"][pred],
@@ -218,6 +243,42 @@ class SGFormer(nn.Module):
             out.update(self._heatmaps(data, (hc, wc), (h0, w0), (h1, w1)))
         data.update(out)
         return out
+
+    def describe(self, image: Tensor) -> Tensor:
+        """The stem's map (B, d, H, W) of images (B, 1|3, H, W): what ``data["stem0"]`` /
+        ``data["stem1"]`` may hold to skip the stem (a per-image cache, :class:`stem.StemCache`)."""
+        if self.stem is None:
+            raise ValueError("this model has no stem")
+        return self.stem(self._gray(image))
+
+    def _stem_map(self, data: dict, i: int, img: Tensor, hp: int, wp: int) -> Tensor:
+        """Image i's stem map (precomputed in ``data["stem{i}"]`` or computed), zero-padded to (hp, wp)."""
+        h, w = img.shape[-2:]
+        m = data.get(f"stem{i}")
+        if m is None and self.stem_cache is not None and not torch.is_grad_enabled():
+            m = self.stem_cache.get(image_key(img), lambda: self.stem(img))
+        elif m is None:
+            m = self.stem(img)
+        elif tuple(m.shape[-2:]) != (h, w) or m.shape[0] != img.shape[0]:
+            raise ValueError(f"stem{i} has shape {tuple(m.shape)}, image{i} {tuple(img.shape)}")
+        return F.pad(m.to(img.dtype), (0, wp - w, 0, hp - h))
+
+    def _stem_windows(self, stems: tuple[Tensor, Tensor], fines: tuple[Tensor, Tensor],
+                      coarse: tuple[Tensor, Tensor], data: dict) -> tuple[Tensor, Tensor]:
+        """Full-resolution fine windows of the stem model: stem descriptors fused with SGFormer's
+        fine features sampled at the same pixels (stem.py)."""
+        b_ids, i_ids, j_ids = data["b_ids"], data["i_ids"], data["j_ids"]
+        window, scale = self.conf["fine_window"], self.conf["coarse_scale"]
+        if len(b_ids) == 0:
+            empty = stems[0].new_empty(0, window**2, stems[0].shape[1])
+            return empty, empty
+        out = []
+        for stem, fine, cells, (_, width) in zip(stems, fines, (i_ids, j_ids), (data["hw0_c"], data["hw1_c"])):
+            ys, xs = window_coords(cells, width, window, scale)
+            out.append((gather_windows(stem, b_ids, cells, width, window, scale),
+                        sample_fine(fine, b_ids, ys, xs, stem.shape[-1] // fine.shape[-1])))
+        m0, m1 = self.fine_preprocess.merge(out[0][1], out[1][1], *coarse, b_ids, i_ids, j_ids)
+        return self.stem_fusion.fine(out[0][0], m0), self.stem_fusion.fine(out[1][0], m1)
 
     def _heatmaps(self, data: dict, hw_c: tuple[int, int], hw0: tuple[int, int],
                   hw1: tuple[int, int]) -> dict:

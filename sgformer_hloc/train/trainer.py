@@ -26,6 +26,7 @@ import logging
 import math
 import os
 import random
+import shutil
 import signal
 import time
 import warnings
@@ -42,6 +43,7 @@ from torch.utils.data import DataLoader
 from .. import distributed
 from . import supervision
 from .config import load_config
+from .stem_cache import TrainStemCache
 from .data import BalancedSampler, HomographyPairs, build_train_set, collate_pairs
 from .distill import DenseDistillation
 from .losses import SGFormerLoss
@@ -154,7 +156,7 @@ def lr_factor(step: int, o: Mapping[str, Any], warmup: int, steps_per_epoch: int
 def default_model_factory(model_cfg: Mapping[str, Any], init_weights: str | None) -> nn.Module:
     """``build_model(preset, **overrides)`` or, with ``init_weights``, from that checkpoint;
     ``model.arch: kornia_loftr`` builds the LoFTR baseline instead (:mod:`.loftr_baseline`)."""
-    from ..model import build_model
+    from ..model import PRESETS, build_model, load_checkpoint, stem_model_from
 
     if model_cfg.get("arch", "sgformer") != "sgformer":
         from .loftr_baseline import ARCH, build_loftr
@@ -166,6 +168,8 @@ def default_model_factory(model_cfg: Mapping[str, Any], init_weights: str | None
     conf.pop("arch", None)
     preset = conf.pop("preset", None)
     if init_weights:
+        if preset and PRESETS[preset].get("stem") and not load_checkpoint(init_weights)[1].get("stem"):
+            return stem_model_from(init_weights, preset, **conf)  # SGFormer's parts from a stemless model
         return build_model(preset=preset, weights=init_weights, **conf)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="SGFormer built with random weights")
@@ -266,9 +270,17 @@ class Trainer:
         o = c["optim"]
         self.total_batch = self.batch_size * d.world_size
         self.lr = float(o["lr"]) * self.total_batch / float(o["reference_batch"])
-        params = list(net.parameters()) + (list(self.distill.head.parameters()) if self.distill else [])
-        self.optimizer = torch.optim.AdamW(params, lr=self.lr, betas=tuple(o["betas"]),
-                                           weight_decay=float(o["weight_decay"]))
+        # a frozen stem stays out; learnt log-scales (stem fusion) take no weight decay toward 1
+        named = [(n, p) for n, p in net.named_parameters() if p.requires_grad]
+        params = [p for n, p in named if ".log_" not in n]
+        params += list(self.distill.head.parameters()) if self.distill else []
+        groups = [{"params": params}, {"params": [p for n, p in named if ".log_" in n], "weight_decay": 0.0}]
+        self.optimizer = torch.optim.AdamW([g for g in groups if g["params"]], lr=self.lr,
+                                           betas=tuple(o["betas"]), weight_decay=float(o["weight_decay"]))
+        self.stem_cache = None
+        if getattr(net, "stem", None) is not None and c["train"]["stem_cache"]:
+            folder = c["train"]["stem_cache"]
+            self.stem_cache = TrainStemCache(net, self.out / "stem_cache" if folder is True else folder)
         t = c["train"]
         limits = [int(t["max_steps"])] if t["max_steps"] else []
         if t["epochs"]:
@@ -316,6 +328,9 @@ class Trainer:
         if not resume:
             return
         path = self.out / "last.pt" if resume == "auto" else Path(resume)
+        campaign = self.cfg["train"]["campaign"]
+        if resume == "auto" and not path.is_file() and campaign and Path(campaign).is_file():
+            path = Path(campaign)  # a new machine: the campaign goes on from its kept stage
         if not path.is_file():
             if resume != "auto":
                 raise FileNotFoundError(f"Cannot resume: {path} not found")
@@ -363,6 +378,8 @@ class Trainer:
     def train_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
         """Supervision, forward, loss, backward, clip, optimizer + scheduler step."""
         data = to_device(batch, self.device)
+        if self.stem_cache is not None:
+            self.stem_cache.fill(data)
         with torch.no_grad():
             supervision.compute_supervision_coarse(data, self.model_conf, **self.cfg["supervision"])
         with torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32,
@@ -522,6 +539,7 @@ class Trainer:
         start_time = time.time()
         max_seconds = float(t["max_minutes"]) * 60 if t["max_minutes"] else None
         reason = "finished" if self.step >= self.max_steps else ""
+        stage_end = self.step + int(t["stage_steps"]) if t["stage_steps"] else None
         bar = None
         in_update = False
         try:
@@ -557,6 +575,8 @@ class Trainer:
                         self.plot()
                     if self.step >= self.max_steps:
                         reason = "finished"
+                    elif stage_end is not None and self.step >= stage_end:
+                        reason = "stage end"  # the schedule goes on in the next stage
                     elif stop:
                         reason = self.stop.reason or ("time limit" if timed_out else "stop on another rank")
                     if reason:
@@ -579,7 +599,13 @@ class Trainer:
             self.stop.restore()
         last = self.save()
         final = None
-        if reason in ("finished", "time limit") and d.is_main:  # a time limit is a planned end
+        if t["campaign"] and d.is_main and last is not None:  # the stage kept for any later machine
+            keep = Path(t["campaign"])
+            keep.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(last, keep.with_name(keep.name + ".tmp"))
+            keep.with_name(keep.name + ".tmp").replace(keep)
+            logger.info("Campaign checkpoint kept: %s (step %d)", keep, self.step)
+        if reason in ("finished", "time limit", "stage end") and d.is_main:  # planned ends
             if self.val_samples and self.step % every["val_every"]:
                 self._run_val()
             final = _save_checkpoint(self.out / "final.pt", self.net,

@@ -33,6 +33,7 @@ _FILL = {
     # teacher pairs (.teacher): sparse correspondences; all rows invalid for the other kinds
     "corr0": lambda: _invalid_corr(), "corr1": lambda: _invalid_corr(),
     "scale0": lambda: torch.ones(2), "scale1": lambda: torch.ones(2),
+    "views_fixed": lambda: False,  # augmented views: no cached stem maps (train/stem_cache.py)
 }
 
 

@@ -105,6 +105,7 @@ class MegaDepthPairs(PairDataset):
             "T_1to0": torch.from_numpy(np.linalg.inv(T_0to1).astype(np.float32)),
             "dataset_name": self.dataset_name, "scene_id": self.scene_id,
             "pair_names": (name0, name1),
+            "views_fixed": True,  # no pixel augmentation: stem maps cacheable (train/stem_cache.py)
         }
         if self.load_depth:
             sample["depth0"] = torch.from_numpy(read_depth(_resolve(self.root, self.depth_paths[i0])))

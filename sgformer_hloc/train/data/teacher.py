@@ -189,7 +189,8 @@ class TeacherPairs(PairDataset):
         names = [entry["image0"], entry["image1"]]
         if rng.random() < self.swap:
             names, (k0, k1) = names[::-1], (k1, k0)
-        out: dict[str, Any] = {"dataset_name": self.dataset_name, "pair_names": tuple(names)}
+        out: dict[str, Any] = {"dataset_name": self.dataset_name, "pair_names": tuple(names),
+                               "views_fixed": True}  # no pixel augmentation: stem maps cacheable
         for i, (name, k) in enumerate(zip(names, (k0, k1))):
             image, mask, scale = resize_pad(read_gray(name), self.img_resize, self.df, self.pad_to)
             out[f"image{i}"], out[f"mask{i}"], out[f"scale{i}"] = image, mask, scale

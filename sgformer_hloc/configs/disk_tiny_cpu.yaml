@@ -1,0 +1,39 @@
+# Frozen-stem campaign: tiny's SGFormer over a frozen DISK stem (preset tiny_disk, model/stem.py),
+# SGFormer's parts from demo.pt v2, the stem from DISK's published weights, the fusion starting at
+# zero (the model starts as the stem alone). v2's data (13 photos' strong-viewpoint homographies and
+# 3 rendered scenes), cosine over 4,000 steps, run in stages of 1,000 steps on one thread; each
+# stage's last.pt is kept in the repository (campaign/), so the next stage resumes on any machine:
+#
+#   python -m sgformer_hloc.train --config disk_tiny_cpu       # one stage -> runs/disk_tiny_cpu/final.pt
+#
+# Its control, the same recipe without the stem: disk_ctl_tiny_cpu.
+base: v3_control_tiny_cpu
+output_dir: runs/disk_tiny_cpu
+init_weights: sgformer_hloc/weights/demo.pt
+model:
+  preset: tiny_disk
+data:
+  train:
+    - type: homography
+      images: ../shared/data/phototourism_samples
+      size: 256
+      n_per_subset: 600
+      viewpoint: {rotation_deg: 30, scale: [0.6, 1.7], perspective: 0.18, translation: 0.1, crop: [0.35, 1.0]}
+    - type: rendered
+      dir: runs/disk_rendered   # shared with the control: the same scenes
+      textures: ../shared/data/phototourism_samples
+      num_scenes: 3
+      num_images: 24
+      image_size: [320, 240]
+      img_resize: 256
+      n_per_subset: 50
+optim:
+  lr: 2.0e-4
+  warmup_steps: 100
+train:
+  max_steps: 4000
+  stage_steps: 1000
+  max_minutes: 150
+  ckpt_every: 250
+  val_every: 500
+  campaign: campaign/disk_tiny_cpu.pt
