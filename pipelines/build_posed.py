@@ -41,6 +41,7 @@ import numpy as np
 import sgformer_hloc  # noqa: F401  (before pycolmap: the package binds the zlib users first)
 import pycolmap
 
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import colmap, datasets, jobs
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
@@ -133,8 +134,10 @@ def main(sfm: str | Path, images: str | Path, out: str | Path, source: str = "",
     summary_path = sfm / "summary.json"
     if not summary_path.is_file():
         raise DatasetError(f"{summary_path} not found: --sfm must be the --outputs folder of pipelines.reconstruct")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise DatasetError(f"{out} exists and is not empty (--overwrite to replace it)")
+    hio.check_output_folder(out, {"--images": images, "--sfm": sfm})
+    hio.prepare_output_folder(out, JOB, overwrite, remove=False)
+    if not 0 <= overlap[0] < overlap[1] <= 1:
+        raise DatasetError(f"--overlap {overlap[0]:g} {overlap[1]:g}: needs 0 <= LO < HI <= 1")
     summary = json.loads(summary_path.read_text())
     refused = acceptance(summary, min_registered, max_reprojection)
     if refused:
@@ -151,6 +154,7 @@ def main(sfm: str | Path, images: str | Path, out: str | Path, source: str = "",
         cams = posed_cameras(rec, [ids[i] for i in used])
         if out.exists():
             shutil.rmtree(out)
+        hio.write_stamp(out, JOB)
         (out / datasets.POSED_IMAGES).mkdir(parents=True)
         for name in cams:
             target = out / datasets.POSED_IMAGES / name
@@ -192,17 +196,20 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", type=Path, required=True, help="the posed scene folder to write")
     parser.add_argument("--source", default="", help="where the photos come from (repository, commit, licence): "
                                                      "first lines of SOURCE.txt")
-    parser.add_argument("--num-pairs", type=int, default=NUM_PAIRS, help="pairs to draw (default: 50)")
-    parser.add_argument("--min-pairs", type=int, default=MIN_PAIRS, help="refuse below this many (default: 40)")
-    parser.add_argument("--overlap", type=float, nargs=2, default=OVERLAP, metavar=("LO", "HI"),
-                        help="covisibility range (default: 0.1 0.7)")
-    parser.add_argument("--min-common", type=int, default=MIN_COMMON, help="common 3D points (default: 100)")
-    parser.add_argument("--min-angle", type=float, default=MIN_ANGLE,
-                        help="median triangulation angle in degrees (default: 2)")
-    parser.add_argument("--min-registered", type=float, default=MIN_REGISTERED,
-                        help="share of photos registered (default: 0.8)")
-    parser.add_argument("--max-reprojection", type=float, default=MAX_REPROJECTION,
-                        help="mean reprojection error in px (default: 1)")
+    parser.add_argument("--num-pairs", type=A.positive_int, default=NUM_PAIRS,
+                        help=A.range_help(A.positive_int, "pairs to draw (default: 50)"))
+    parser.add_argument("--min-pairs", type=A.positive_int, default=MIN_PAIRS,
+                        help=A.range_help(A.positive_int, "refuse below this many (default: 40)"))
+    parser.add_argument("--overlap", type=A.unit_interval, nargs=2, default=OVERLAP, metavar=("LO", "HI"),
+                        help="covisibility range (default: 0.1 0.7); 0 <= LO < HI <= 1")
+    parser.add_argument("--min-common", type=A.nonnegative_int, default=MIN_COMMON,
+                        help=A.range_help(A.nonnegative_int, "common 3D points (default: 100)"))
+    parser.add_argument("--min-angle", type=A.angle_degrees, default=MIN_ANGLE,
+                        help=A.range_help(A.angle_degrees, "median triangulation angle in degrees (default: 2)"))
+    parser.add_argument("--min-registered", type=A.unit_interval, default=MIN_REGISTERED,
+                        help=A.range_help(A.unit_interval, "share of photos registered (default: 0.8)"))
+    parser.add_argument("--max-reprojection", type=A.positive_float, default=MAX_REPROJECTION,
+                        help=A.range_help(A.positive_float, "mean reprojection error in px (default: 1)"))
     parser.add_argument("--seed", type=int, default=0, help="pair drawing seed (default: 0)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     jobs.add_logging_arguments(parser)

@@ -31,6 +31,7 @@ from typing import Sequence
 
 import numpy as np
 
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import datasets, jobs, viz
 from sgformer_hloc import evaluation as E
 from sgformer_hloc import io as hio
@@ -165,7 +166,8 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--reference", default=None,
                         help="the method that the paired differences are against (default: the first of --methods)")
     jobs.add_pose_arguments(parser, RESIZE_MAX)
-    parser.add_argument("--replicates", type=int, default=REPLICATES, help="bootstrap replicates (default: 2000)")
+    parser.add_argument("--replicates", type=A.positive_int, default=REPLICATES,
+                        help=A.range_help(A.positive_int, "bootstrap replicates (default: 2000)"))
     parser.add_argument("--seed", type=int, default=0, help="bootstrap seed (default: 0)")
     args = jobs.parse_job_args(parser, argv)
     out = jobs.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.reference, args.resize_max,

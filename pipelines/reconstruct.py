@@ -182,7 +182,7 @@ def read_reference_cameras(path: Path) -> dict[str, np.ndarray]:
             raise ReconstructionError(str(err)) from None
     out: dict[str, np.ndarray] = {}
     bad = []
-    for lineno, raw in enumerate(path.read_text().splitlines(), 1):
+    for lineno, raw in enumerate(hio.read_text(path, "reference cameras file").splitlines(), 1):
         parts = raw.split()
         if not parts or (lineno == 1 and len(parts) == 1 and parts[0].isdigit()):
             continue
@@ -194,8 +194,10 @@ def read_reference_cameras(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             bad.append(f"  {path}:{lineno}: non-numeric values")
             continue
+        if parts[0] in out:
+            bad.append(f"  {path}:{lineno}: {parts[0]} listed again")
         R, t = v[9:18].reshape(3, 3), v[18:21]
-        out[parts[0]] = np.concatenate([R, t[:, None]], 1)
+        out.setdefault(parts[0], np.concatenate([R, t[:, None]], 1))
     if bad:
         raise ReconstructionError("Bad reference camera lines:\n" + "\n".join(bad[:20]))
     if not out:
@@ -387,12 +389,13 @@ def database_sift(database: Path, image_dir: Path, names: Sequence[str], pairs_p
             extraction_options=pycolmap.FeatureExtractionOptions({"num_threads": num_threads}),
             device=pycolmap.Device.cpu)
         t1 = time.perf_counter()
-        pycolmap.match_image_pairs(
-            str(database),
-            matching_options=pycolmap.FeatureMatchingOptions({"num_threads": num_threads,
-                                                              "skip_geometric_verification": True}),
-            pairing_options=pycolmap.ImportedPairingOptions({"match_list_path": str(pairs_path)}),
-            device=pycolmap.Device.cpu)
+        with colmap.colmap_pairs_file(database, pairs_path) as colmap_pairs:  # names with spaces
+            pycolmap.match_image_pairs(
+                str(database),
+                matching_options=pycolmap.FeatureMatchingOptions({"num_threads": num_threads,
+                                                                  "skip_geometric_verification": True}),
+                pairing_options=pycolmap.ImportedPairingOptions({"match_list_path": str(colmap_pairs)}),
+                device=pycolmap.Device.cpu)
     t2 = time.perf_counter()
     ids = colmap.get_image_ids(database)
     missing = [n for n in names if n not in ids]
@@ -876,6 +879,7 @@ def main(images: str | Path, outputs: str | Path, matcher: str = "sgformer",
     if mapper_type not in MAPPERS:
         raise ReconstructionError(f"--mapper must be one of {MAPPERS}, not {mapper_type!r}")
     image_dir, sfm_dir = Path(images), Path(outputs)
+    hio.check_output_folder(sfm_dir, {"--images": image_dir})  # else a rerun maps its own pictures
     names = list_images(image_dir, image_list)
     sfm_dir.mkdir(parents=True, exist_ok=True)
     ref_cams = read_reference_cameras(Path(reference)) if reference is not None else None

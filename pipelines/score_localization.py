@@ -25,6 +25,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from sgformer_hloc import aachen, jobs
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import io as hio
 from sgformer_hloc.errors import LocalizationError
 
@@ -38,9 +39,7 @@ def main(submissions: list[str | Path], dataset: str | Path | None = None,
     """Score each submission (:func:`sgformer_hloc.aachen.score`), write ``<stem>_score.json``
     beside it; returns ``{"scores": {label: score}, "table": markdown}``. Labels default to the
     submissions' file names."""
-    labels = labels or [Path(s).stem for s in submissions]
-    if len(labels) != len(submissions):
-        raise LocalizationError(f"{len(labels)} labels for {len(submissions)} submissions")
+    labels = aachen.submission_labels(submissions, labels)
     if report is not None and len(submissions) > 1:
         raise LocalizationError("--report goes with one submission")
     scores = {}
@@ -61,7 +60,9 @@ def cli(argv: list[str] | None = None) -> dict:
     parser = jobs.job_parser(JOB, __doc__, "Writes <submission stem>_score.json beside each submission.")
     parser.add_argument("--submission", nargs="+", required=True,
                         help="submission file(s) 'name qw qx qy qz tx ty tz'")
-    parser.add_argument("--labels", nargs="+", default=None, help="row labels (default: file names)")
+    parser.add_argument("--labels", nargs="+", default=None,
+                        help="row labels, one per submission (default: file names, with their folders when "
+                             "two share one)")
     parser.add_argument("--dataset", type=Path, default=None,
                         help="Aachen-layout dataset: true poses, query lists, units and scene size from it")
     parser.add_argument("--ground-truth", type=Path, default=None,
@@ -72,11 +73,11 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--units", choices=["auto", "metric", "arbitrary"], default="auto",
                         help="metric: thresholds in metres; arbitrary: position thresholds x scene size / "
                              "3 m; auto (default): the dataset's conversion.json, else metric")
-    parser.add_argument("--scene-size", type=float, default=None,
+    parser.add_argument("--scene-size", type=A.positive_float, default=None,
                         help="scene size in its units (default: median distance between the dataset's "
-                             "db camera centres)")
-    parser.add_argument("--thresholds", default="aachen",
-                        help="'aachen' (default), 'paper' or 'M,DEG M,DEG ...'")
+                             f"db camera centres); {A.positive_float.range}")
+    parser.add_argument("--thresholds", type=jobs.thresholds_arg, default="aachen",
+                        help=f"'aachen' (default), 'paper' or {jobs.THRESHOLDS_HELP}")
     parser.add_argument("--report", type=Path, default=None,
                         help="the localization *_report.json (default: the one beside the submission)")
     jobs.add_logging_arguments(parser)

@@ -67,6 +67,8 @@ QUERY_GLOB = "queries/*_time_queries_with_intrinsics.txt"
 POSED_GROUND_TRUTH = "ground_truth/query_poses.txt"
 POSED_CONVERSION = "ground_truth/conversion.json"
 POSED_QUERY_FOLDER = "query/day/posed"
+#: the stamp of :func:`posed_to_aachen`'s output folders (``overwrite`` replaces only those)
+POSED_JOB = "posed_to_aachen"
 UNITS = ("metric", "arbitrary")
 #: Scenes in arbitrary units: the position thresholds are scaled by scene size / this many metres,
 #: the scene size being the median distance between the database camera centres
@@ -227,16 +229,20 @@ def read_intrinsics(path: Path) -> dict[str, pycolmap.Camera]:
 
 
 def _image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file; an unreadable one is a :class:`DatasetError` naming it."""
     try:
         from PIL import Image
 
         with Image.open(path) as im:
+            im.verify()  # the header alone would pass a truncated or garbage body
             return im.size
     except ImportError:  # pragma: no cover - PIL ships with matplotlib
         from sgformer_hloc.images import read_image
 
         h, w = read_image(path).shape[:2]
         return w, h
+    except (OSError, SyntaxError, ValueError) as err:  # PIL's UnidentifiedImageError is an OSError
+        raise DatasetError(f"{path}: not a readable image ({type(err).__name__}: {err})") from None
 
 
 def colmap_from_nvm(nvm: Path, image_dir: Path, output: Path, intrinsics: Path | None = None
@@ -346,25 +352,32 @@ def posed_to_aachen(scene: str | Path, out: str | Path, units: str = "arbitrary"
     db, queries = split_posed_views(names)
     if len(db) < 2 or not queries:
         raise DatasetError(f"{scene}: {len(names)} views with images; the split needs at least 3")
-    if out.exists():
-        if not overwrite and any(out.iterdir()):
-            raise DatasetError(f"{out} exists and is not empty (pass overwrite to replace it)")
-        for sub in ("images_upright", "3D-models", "queries", "ground_truth"):
-            if (out / sub).is_symlink() or (out / sub).is_file():
-                (out / sub).unlink()
-            elif (out / sub).is_dir():
-                shutil.rmtree(out / sub)
+    hio.check_output_folder(out, {"--scene": scene})
+    hio.prepare_output_folder(out, POSED_JOB, overwrite, remove=False)
+    sizes = {n: _image_size(image_dir / n) for n in names}  # every image read before anything is written
+    hio.prepare_output_folder(out, POSED_JOB, overwrite)
+    try:
+        return _write_posed_dataset(scene, out, cams, db, queries, sizes, missing, units, link)
+    except BaseException:  # an interrupted conversion leaves nothing that blocks the next one
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _write_posed_dataset(scene: Path, out: Path, cams: Mapping, db: list[str], queries: list[str],
+                         sizes: Mapping[str, tuple[int, int]], missing: list[str], units: str,
+                         link: bool) -> dict:
+    """The files of :func:`posed_to_aachen` (its checks done), the stamp first."""
+    hio.write_stamp(out, POSED_JOB)
+    image_dir = scene / datasets.POSED_IMAGES
     images_out = out / "images_upright"
     rel = {n: f"db/{n}" for n in db} | {n: f"{POSED_QUERY_FOLDER}/{n}" for n in queries}
-    sizes = {}
-    for n in names:
+    for n in db + queries:
         dst = images_out / rel[n]
         dst.parent.mkdir(parents=True, exist_ok=True)
         if link:
             dst.symlink_to((image_dir / n).resolve())
         else:
             shutil.copy2(image_dir / n, dst)
-        sizes[n] = _image_size(image_dir / n)
 
     def pinhole(n: str) -> pycolmap.Camera:
         K = cams[n][0]
@@ -382,11 +395,14 @@ def posed_to_aachen(scene: str | Path, out: str | Path, units: str = "arbitrary"
                                          pycolmap.Rigid3d(cams[n][1][:3]))
     model_dir = out / V11_MODEL
     model_dir.mkdir(parents=True, exist_ok=True)
-    rec.write_text(str(model_dir))
+    if any(any(c.isspace() for c in n) for n in db):  # COLMAP's text model cuts names at a space
+        rec.write_binary(str(model_dir))
+    else:
+        rec.write_text(str(model_dir))
     lines = []
     for n in queries:
         cam = pinhole(n)
-        lines.append(" ".join([rel[n], "PINHOLE", str(cam.width), str(cam.height)]
+        lines.append(" ".join([hio.quote_name(rel[n]), "PINHOLE", str(cam.width), str(cam.height)]
                               + [f"{v:.10g}" for v in cam.params]))
     qfile = out / "queries" / "day_time_queries_with_intrinsics.txt"
     qfile.parent.mkdir(parents=True, exist_ok=True)
@@ -450,7 +466,7 @@ def score_submission(submission: str | Path, ground_truth: str | Path | Mapping[
     would), and its inlier counts join the per-query rows."""
     submission = Path(submission)
     thresholds = localization.parse_thresholds(thresholds)
-    gt = read_pose_file(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
+    gt = datasets.read_ground_truth(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
     if units not in ("metric", "arbitrary"):
         raise LocalizationError(f"units must be 'metric' or 'arbitrary', not {units!r}")
     if units == "arbitrary" and not (size and size > 0):
@@ -458,6 +474,8 @@ def score_submission(submission: str | Path, ground_truth: str | Path | Mapping[
                                 "between the database camera centres)")
     scale = size / SCENE_SIZE_REFERENCE_M if units == "arbitrary" else 1.0
     condition = localization.query_conditions(queries) if queries is not None else {n: "all" for n in gt}
+    # every line checked first; a query without a line is a failure, not an error
+    datasets.validate_submission(submission, list(condition), allow_missing=list(condition))
     if report is None and submission.with_name(submission.stem + "_report.json").is_file():
         report = submission.with_name(submission.stem + "_report.json")
     if isinstance(report, (str, Path)):
@@ -492,6 +510,25 @@ def score_submission(submission: str | Path, ground_truth: str | Path | Mapping[
     if overall is not None:
         out.update(recall=overall["recall"], median_t=overall["median_t"], median_R=overall["median_R"])
     return out
+
+
+def submission_labels(submissions: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[str]:
+    """One row label per submission: ``labels``, else the file stems, made unique by their folders
+    (``a/sub.txt``, ``b/sub.txt`` -> ``a/sub``, ``b/sub``); a label given twice is an error."""
+    if labels is None:
+        paths = [Path(s) for s in submissions]
+        labels = [p.stem for p in paths]
+        depth = 1
+        while len(set(labels)) < len(labels) and depth < 64:
+            labels = ["/".join(p.with_suffix("").parts[-1 - depth:]) for p in paths]
+            depth += 1
+    labels = list(labels)
+    if len(labels) != len(submissions):
+        raise LocalizationError(f"{len(labels)} labels for {len(submissions)} submissions")
+    twice = sorted({lbl for lbl in labels if labels.count(lbl) > 1})
+    if twice:
+        raise LocalizationError(f"one submission per label: {', '.join(twice)} given twice")
+    return labels
 
 
 def score_table(scores: Mapping[str, dict]) -> str:

@@ -221,6 +221,35 @@ def write_pairs_for_colmap(pairs: Sequence[Pair], path: str | Path) -> Path:
     return Path(path)
 
 
+@contextmanager
+def colmap_pairs_file(database_path: str | Path, pairs: str | Path | Iterable[Pair]) -> Iterator[Path]:
+    """A COLMAP pairs file of ``pairs`` for the images of ``database_path``, for as long as the
+    context lasts. COLMAP splits those lines at spaces, so images whose names hold whitespace are
+    renamed in the database to space-free aliases meanwhile, and back afterwards (also on error)."""
+    pairs = _pairs(pairs)
+    spaced = {n for p in pairs for n in p if any(c.isspace() for c in n)}
+    renamed: dict[str, tuple[int, str]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            if spaced:
+                with open_database(database_path) as db:
+                    for im in db.read_all_images():
+                        if im.name in spaced:
+                            renamed[im.name] = (im.image_id, f"sgformer-alias-{im.image_id}")
+                            im.name = renamed[im.name][1]
+                            db.update_image(im)
+            alias = {n: a for n, (_, a) in renamed.items()}
+            yield write_pairs_for_colmap([(alias.get(a, a), alias.get(b, b)) for a, b in pairs],
+                                         Path(tmp) / "pairs.txt")
+        finally:
+            if renamed:
+                with open_database(database_path) as db:
+                    for name, (image_id, _) in renamed.items():
+                        im = db.read_image(image_id)
+                        im.name = name
+                        db.update_image(im)
+
+
 def verify_ransac(database_path: str | Path, pairs: str | Path | Iterable[Pair],
                   options: dict | None = None, verbose: bool = False) -> None:
     """RANSAC geometric verification of imported matches (``pycolmap.verify_matches``; hloc's

@@ -26,6 +26,7 @@ from __future__ import annotations
 import logging
 import pickle
 from dataclasses import dataclass
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -268,8 +269,8 @@ def find_posed_scenes(root: str | Path) -> list[Path]:
 def read_posed_cameras(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """``cameras.txt`` -> ``{name: (K 3x3, T_w2c 4x4)}``; bad lines raise naming the line."""
     path = Path(path)
-    cams, bad = {}, []
-    for lineno, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    cams, bad, first = {}, [], {}
+    for lineno, raw in enumerate(hio.read_text(path, "cameras file").splitlines(), 1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -283,13 +284,17 @@ def read_posed_cameras(path: str | Path) -> dict[str, tuple[np.ndarray, np.ndarr
             R = v[4:13].reshape(3, 3)
             if abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
                 raise ValueError("r11..r33 is not a rotation")
+            if parts[0] in first:  # never let the last line win silently
+                raise ValueError(f"{parts[0]} listed again (first on line {first[parts[0]]})")
         except ValueError as err:
-            bad.append(f"  {path}:{lineno}: {err}")
+            bad.append(f"{path}:{lineno}: {err}")
             continue
+        first[parts[0]] = lineno
         cams[parts[0]] = (geo.intrinsics_matrix(*v[:4]), geo.pose_matrix(R, v[13:16]))
     if bad:
-        raise DatasetError("Bad camera lines (expected 'name fx fy cx cy r11 .. r33 t1 t2 t3'):\n"
-                           + "\n".join(bad[:20]))
+        more = f" (and {len(bad) - 5} more)" if len(bad) > 5 else ""
+        raise DatasetError("Bad camera lines (expected 'name fx fy cx cy r11 .. r33 t1 t2 t3'): "
+                           + "; ".join(bad[:5]) + more)
     if not cams:
         raise DatasetError(f"No cameras in {path}")
     return cams
@@ -346,6 +351,67 @@ def write_posed_scene(folder: str | Path, cameras: dict[str, tuple[np.ndarray, n
 # =============================================================================================
 # Localization submissions
 # =============================================================================================
+#: unit quaternions in submission and ground-truth lines: ``|norm - 1|`` at most this
+QUATERNION_TOLERANCE = 1e-6
+POSE_FIELDS = "name qw qx qy qz tx ty tz"
+
+
+def _pose_lines(path: Path, what: str, comments: bool) -> Iterator[tuple[int, str | None, np.ndarray | None, str | None]]:
+    """``(lineno, name, values, problem)`` of each line of a pose file (``comments``: blank and
+    ``#`` lines skipped, else they are problems); the name may hold spaces, the 7 numbers may not."""
+    for lineno, line in enumerate(hio.read_text(path, what).splitlines(), 1):
+        if comments and (not line.strip() or line.lstrip().startswith("#")):
+            continue
+        parts = line.rsplit(maxsplit=7)
+        if not parts:
+            yield lineno, None, None, "empty line"
+            continue
+        if len(parts) != 8:
+            yield lineno, None, None, f"{len(parts)} fields, expected 8 ({POSE_FIELDS})"
+            continue
+        try:
+            values = np.array([float(v) for v in parts[1:]])
+        except ValueError:
+            yield lineno, parts[0], None, "non-numeric pose values"
+            continue
+        norm = np.linalg.norm(values[:4])
+        if not np.all(np.isfinite(values)):
+            yield lineno, parts[0], values, "non-finite pose values"
+        elif abs(norm - 1.0) > QUATERNION_TOLERANCE:
+            yield lineno, parts[0], values, (f"quaternion norm {norm:.9f} != 1 (unit quaternions: "
+                                             f"|norm - 1| <= {QUATERNION_TOLERANCE:g})")
+        else:
+            yield lineno, parts[0], values, None
+
+
+def _problems(path: Path, what: str, problems: list[str]) -> str:
+    more = f" (and {len(problems) - 10} more)" if len(problems) > 10 else ""
+    return f"{path} is not a valid {what} ({len(problems)} problems): " + "; ".join(problems[:10]) + more
+
+
+def read_ground_truth(path: str | Path) -> dict[str, np.ndarray]:
+    """True poses (``name qw qx qy qz tx ty tz`` lines, the submission format) -> ``{name: 4x4
+    world-to-camera}``, every line checked first (8 fields, finite numbers, unit quaternions, each
+    name once); a bad file is a :class:`DatasetError` naming its lines."""
+    path = Path(path)
+    poses: dict[str, np.ndarray] = {}
+    first: dict[str, int] = {}
+    problems = []
+    for lineno, name, values, problem in _pose_lines(path, "ground-truth file", comments=True):
+        if name is not None and name in first:
+            problem = f"{name} listed again (first on line {first[name]})"
+        if problem:
+            problems.append(f"line {lineno}: {problem}")
+            continue
+        first[name] = lineno
+        poses[name] = geo.pose_matrix(geo.qvec_to_rotmat(values[:4]), values[4:])
+    if problems:
+        raise DatasetError(_problems(path, "ground-truth file", problems))
+    if not poses:
+        raise DatasetError(f"{path}: no ground-truth poses ({POSE_FIELDS} lines)")
+    return poses
+
+
 def validate_submission(path: str | Path, query_names: list[str] | tuple[str, ...],
                         allow_missing=()) -> int:
     """Check an Aachen / visuallocalization.net submission: lines ``name qw qx qy qz tx ty tz``,
@@ -359,37 +425,25 @@ def validate_submission(path: str | Path, query_names: list[str] | tuple[str, ..
     may_miss = {Path(n).name for n in allow_missing}
     seen: dict[str, int] = {}
     problems: list[str] = []
-    lines = path.read_text(encoding="utf-8").splitlines()
-    for lineno, line in enumerate(lines, 1):
-        parts = line.split()
-        if not parts:
-            problems.append(f"line {lineno}: empty line")
-            continue
-        if len(parts) != 8:
-            problems.append(f"line {lineno}: {len(parts)} fields, expected 8 (name qw qx qy qz tx ty tz)")
-            continue
-        name = parts[0]
-        if "/" in name or "\\" in name:
-            problems.append(f"line {lineno}: {name!r} is a path; write the file name only")
-        if name in seen:
-            problems.append(f"line {lineno}: {name} listed again (first on line {seen[name]})")
-        seen.setdefault(name, lineno)
-        if Path(name).name not in expected:
-            problems.append(f"line {lineno}: {name} is not a listed query")
-        try:
-            values = np.array([float(v) for v in parts[1:]])
-        except ValueError:
-            problems.append(f"line {lineno}: non-numeric pose values")
-            continue
-        if not np.all(np.isfinite(values)):
-            problems.append(f"line {lineno}: non-finite pose values")
-        elif abs(np.linalg.norm(values[:4]) - 1.0) > 1e-6:
-            problems.append(f"line {lineno}: quaternion norm {np.linalg.norm(values[:4]):.9f} != 1")
+    num_lines = 0
+    for lineno, name, _, problem in _pose_lines(path, "submission", comments=False):
+        num_lines = lineno
+        if name is not None:
+            if "/" in name or "\\" in name:
+                problems.append(f"line {lineno}: {name!r} is a path; write the file name only")
+            if name in seen:
+                problems.append(f"line {lineno}: {name} listed again (first on line {seen[name]})")
+            seen.setdefault(name, lineno)
+            if Path(name).name not in expected:
+                problems.append(f"line {lineno}: {name} is not a listed query")
+        if problem:
+            problems.append(f"line {lineno}: {problem}")
+    if seen and not expected & {Path(n).name for n in seen}:
+        problems.append(f"none of its {len(seen)} names is a listed query (a submission of another dataset?)")
     missing = sorted(expected - {Path(n).name for n in seen} - may_miss)
     if missing:
         problems.append(f"{len(missing)} listed queries have no line: {missing[:10]}"
                         f"{' ...' if len(missing) > 10 else ''}")
     if problems:
-        raise SubmissionError(f"{path} is not a valid submission ({len(problems)} problems):\n  "
-                              + "\n  ".join(problems[:30]))
-    return len(lines)
+        raise SubmissionError(_problems(path, "submission", problems))
+    return num_lines

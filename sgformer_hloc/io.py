@@ -192,7 +192,9 @@ def open_h5(path: str | Path, mode: str = "r", **kwargs: Any) -> h5py.File:
 # Pairs files
 
 
-def _split_pair_line(line: str) -> list[str] | None:
+def split_quoted(line: str) -> list[str] | None:
+    """The whitespace-separated fields of ``line``, double-quoted ones (:func:`quote_name`) kept whole;
+    None for an unclosed quote."""
     if '"' in line or "'" in line:
         try:
             return shlex.split(line, comments=False, posix=True)
@@ -213,7 +215,7 @@ def parse_pairs(path: str | Path) -> list[Pair]:
             line = raw.strip()
             if not line or line.startswith("#"):
                 continue
-            names = _split_pair_line(line)
+            names = split_quoted(line)
             if names is None or len(names) != 2 or not all(names):
                 bad.append(f"  line {lineno}: {raw.rstrip()!r}")
                 continue
@@ -253,7 +255,9 @@ def parse_retrieval(path: str | Path) -> dict[str, list[str]]:
     return out
 
 
-def _quote(name: str) -> str:
+def quote_name(name: str) -> str:
+    """``name`` as a field of a whitespace-separated line: double-quoted when it holds whitespace or
+    quotes (read back by :func:`split_quoted`)."""
     if not name or any(c.isspace() for c in name) or '"' in name or "'" in name:
         return '"' + name.replace("\\", "\\\\").replace('"', '\\"') + '"'
     return name
@@ -262,7 +266,7 @@ def _quote(name: str) -> str:
 def write_pairs(path: str | Path, pairs: Iterable[Pair]) -> Path:
     """Write a pairs file (atomically); names with whitespace or quotes are double-quoted."""
     path = Path(path)
-    text = "".join(f"{_quote(a)} {_quote(b)}\n" for a, b in pairs)
+    text = "".join(f"{quote_name(a)} {quote_name(b)}\n" for a, b in pairs)
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return path
@@ -336,6 +340,92 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return path
+
+
+def read_text(path: str | Path, what: str = "file") -> str:
+    """The UTF-8 text of ``path``; a binary or otherwise undecodable file is a
+    :class:`~sgformer_hloc.errors.DatasetError` naming it and the first bad byte."""
+    from .errors import DatasetError
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{what} not found: {path}")
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise DatasetError(f"{path}: not a UTF-8 text {what} (byte {err.start} is "
+                           f"{err.object[err.start:err.start + 1]!r})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Output folders: never one that is, holds or lies inside an input; replaced only when this job
+# wrote it (its stamp)
+
+#: the file by which a job marks an output folder as its own (``{"job": ..., "settings": ...}``)
+JOB_STAMP = ".sgformer-job.json"
+
+
+def _overlap(out: Path, path: Path) -> str | None:
+    out, path = Path(os.path.realpath(out)), Path(os.path.realpath(path))
+    if out == path:
+        return "is"
+    if path in out.parents:
+        return "lies inside"
+    if out in path.parents:
+        return "holds"
+    return None
+
+
+def check_output_folder(out: str | Path, inputs: dict[str, str | Path | None]) -> None:
+    """Refuse an output folder that is, holds or lies inside one of ``inputs`` (``{option: path}``;
+    None entries skipped): a job must never write into (or replace) what it reads."""
+    from .errors import DatasetError
+
+    for option, path in inputs.items():
+        if path is not None and (how := _overlap(Path(out), Path(path))):
+            raise DatasetError(f"the output folder {out} {how} the input {option} {path}: "
+                               "write to a folder of its own")
+
+
+def read_stamp(out: str | Path) -> dict | None:
+    """The stamp a job left in ``out`` (:data:`JOB_STAMP`), or None."""
+    path = Path(out) / JOB_STAMP
+    try:
+        return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+    except (ValueError, UnicodeDecodeError):
+        return None
+
+
+def write_stamp(out: str | Path, job: str, settings: Any = None) -> None:
+    """Mark ``out`` as written by ``job`` (with the settings that a rerun must match)."""
+    Path(out).mkdir(parents=True, exist_ok=True)
+    write_json_atomic(Path(out) / JOB_STAMP, {"job": job, "settings": jsonable(settings)})
+
+
+def prepare_output_folder(out: str | Path, job: str, overwrite: bool, flag: str = "--overwrite",
+                          remove: bool = True) -> bool:
+    """Make ``out`` ready for a fresh run of ``job``: an empty or missing folder is used as is; a
+    non-empty one is replaced only with ``overwrite`` and only when it carries ``job``'s stamp
+    (:func:`write_stamp`); anything else is a :class:`~sgformer_hloc.errors.DatasetError`.
+    Returns whether there was an old output; ``remove=False`` only checks (the caller removes
+    it once the new one is ready to be written)."""
+    from .errors import DatasetError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out} exists and is not a folder")
+    if not out.exists() or not any(out.iterdir()):
+        return False
+    stamp = read_stamp(out)
+    if stamp is None or stamp.get("job") != job:
+        writer = f"written by {stamp.get('job')}" if stamp else f"not written by {job}"
+        raise DatasetError(f"{out} exists, is not empty and was {writer}: {job} replaces only its own "
+                           "output; choose another folder")
+    if not overwrite:
+        raise DatasetError(f"{out} exists and is not empty (pass {flag} to replace it)")
+    if remove:
+        shutil.rmtree(out)
+    return True
 
 
 def finite_or_none(x: Any) -> Any:

@@ -29,6 +29,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from . import argtypes as A
 from . import confs, dense, matchers, relpose, retrieval
 from . import io as hio
 from .errors import DatasetError, SubmissionError
@@ -43,10 +44,10 @@ T = TypeVar("T")
 #: The errors that the evaluation jobs (hpatches, megadepth, divergence) report in one line.
 EVALUATION_ERRORS: tuple[type[BaseException], ...] = (
     DatasetError, matchers.MatcherError, CheckpointError, ImageError,
-    hio.FileLockedError, hio.HDF5FileError, hio.JournalError)
+    hio.FileLockedError, hio.HDF5FileError, hio.JournalError, hio.PairsFileError)
 #: The errors that the hloc jobs (localize, aachen, reconstruct, demo) report in one line.
 CLI_ERRORS: tuple[type[BaseException], ...] = EVALUATION_ERRORS + (
-    SubmissionError, hio.PairsFileError, dense.DenseMatchingError, retrieval.RetrievalError,
+    SubmissionError, dense.DenseMatchingError, retrieval.RetrievalError,
     FileNotFoundError)
 
 
@@ -120,9 +121,9 @@ def add_evaluation_arguments(parser: argparse.ArgumentParser, default_methods: s
                         help="comma-separated matcher specs NAME[@PRESET][:WEIGHTS]: sgformer (shipped demo "
                              "weights), sgformer:PATH, sgformer@tiny|outdoor (random init, tests), sift, "
                              f"loftr:PATH (default: {default_methods})")
-    parser.add_argument("--match-threshold", type=float, default=None,
+    parser.add_argument("--match-threshold", type=A.unit_interval, default=None,
                         help="coarse confidence threshold of the learned matchers (sgformer, loftr); default: "
-                             "the checkpoint's (0.2). SIFT keeps its ratio test (0.8)")
+                             f"the checkpoint's (0.2). SIFT keeps its ratio test (0.8); {A.unit_interval.range}")
     parser.add_argument("--cache", type=Path, default=None, help="cache folder (default: OUTPUTS/cache)")
     parser.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
     add_logging_arguments(parser, verbose=None, quiet="warnings only (no progress log)")
@@ -133,8 +134,9 @@ def add_pose_arguments(parser: argparse.ArgumentParser, resize_max: int) -> None
     :mod:`sgformer_hloc.relpose`)."""
     parser.add_argument("--resize-max", type=parse_resize_max, default=resize_max,
                         help=f"{RESIZE_MAX_HELP} (default: {resize_max})")
-    parser.add_argument("--ransac-thresh", type=float, default=relpose.RANSAC_THRESH,
-                        help=f"RANSAC threshold in pixels, divided by the mean focal (default: {relpose.RANSAC_THRESH:g})")
+    parser.add_argument("--ransac-thresh", type=A.positive_float, default=relpose.RANSAC_THRESH,
+                        help=A.range_help(A.positive_float, "RANSAC threshold in pixels, divided by the mean focal "
+                                          f"(default: {relpose.RANSAC_THRESH:g})"))
 
 
 def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "sgformer_aachen") -> None:
@@ -153,8 +155,8 @@ def add_matcher_arguments(parser: argparse.ArgumentParser, default_conf: str = "
                         "tests only; default: the checkpoint's preset)")
     g.add_argument("--conf", default=default_conf, choices=list(confs.confs),
                    help=f"dense-matching conf (default: {default_conf})")
-    g.add_argument("--match-threshold", type=float, default=None,
-                   help="SGFormer coarse confidence threshold (default: the conf's 0.2)")
+    g.add_argument("--match-threshold", type=A.unit_interval, default=None,
+                   help=A.range_help(A.unit_interval, "SGFormer coarse confidence threshold (default: the conf's 0.2)"))
     g.add_argument("--resize-max", type=parse_resize_max, default=None,
                    help=f"{RESIZE_MAX_HELP} (default: the conf's, 1024)")
 
@@ -171,30 +173,34 @@ def add_localization_arguments(parser: argparse.ArgumentParser, query_pairs_defa
     """The ``localization`` group of :func:`sgformer_hloc.localization.localize`'s settings, plus
     ``--overwrite``, ``--verbose`` and ``--quiet``."""
     g = parser.add_argument_group("localization")
-    g.add_argument("--num-covis", type=int, default=20,
-                   help="db pairs: top-k covisible images per db image (default: 20)")
+    g.add_argument("--num-covis", type=A.positive_int, default=20,
+                   help=A.range_help(A.positive_int, "db pairs: top-k covisible images per db image (default: 20)"))
     g.add_argument("--query-pairs", type=Path, default=None,
                    help="retrieval pairs file 'query db' (e.g. pairs-query-netvlad50.txt); default: "
                         f"{query_pairs_default}")
-    g.add_argument("--num-loc", type=int, default=None,
-                   help="keep the first k db images per query of --query-pairs (default: all)")
+    g.add_argument("--num-loc", type=A.positive_int, default=None,
+                   help=A.range_help(A.positive_int, "keep the first k db images per query of --query-pairs "
+                                     "(default: all)"))
     g.add_argument("--retrieval", choices=retrieval.METHODS, default="vlad",
                    help="built-in retrieval: VLAD or bag of words over RootSIFT (default: vlad)")
-    g.add_argument("--num-retrieved", type=int, default=20,
-                   help="built-in retrieval: db images per query (default: 20; aachen: 50)")
+    g.add_argument("--num-retrieved", type=A.positive_int, default=20,
+                   help=A.range_help(A.positive_int, "built-in retrieval: db images per query (default: 20; "
+                                     "aachen: 50)"))
     g.add_argument("--ignore-two-view-tracks", action="store_true",
                    help="triangulation: drop points seen by only two db images (COLMAP's default; "
                         "default here: keep them, the poses are known)")
     from .localization import MIN_INLIER_RATIO, MIN_INLIERS
 
-    g.add_argument("--ransac-thresh", type=float, default=12.0,
-                   help="absolute-pose RANSAC max reprojection error in px (default: 12, hloc)")
-    g.add_argument("--min-inliers", type=int, default=MIN_INLIERS,
-                   help=f"inlier rule: a pose with fewer PnP inliers is a failure (default: {MIN_INLIERS}; "
-                        "0 with --min-inlier-ratio 0: every RANSAC pose counts, as hloc)")
-    g.add_argument("--min-inlier-ratio", type=float, default=MIN_INLIER_RATIO,
-                   help="inlier rule: a pose whose inliers are a smaller share of the 2D-3D "
-                        f"correspondences is a failure (default: {MIN_INLIER_RATIO:g})")
+    g.add_argument("--ransac-thresh", type=A.positive_float, default=12.0,
+                   help=A.range_help(A.positive_float, "absolute-pose RANSAC max reprojection error in px "
+                                     "(default: 12, hloc)"))
+    g.add_argument("--min-inliers", type=A.nonnegative_int, default=MIN_INLIERS,
+                   help=A.range_help(A.nonnegative_int, "inlier rule: a pose with fewer PnP inliers is a "
+                                     f"failure (default: {MIN_INLIERS}; 0 with --min-inlier-ratio 0: every "
+                                     "RANSAC pose counts, as hloc)"))
+    g.add_argument("--min-inlier-ratio", type=A.unit_interval, default=MIN_INLIER_RATIO,
+                   help=A.range_help(A.unit_interval, "inlier rule: a pose whose inliers are a smaller share of "
+                                     f"the 2D-3D correspondences is a failure (default: {MIN_INLIER_RATIO:g})"))
     g.add_argument("--covisibility-clustering", action="store_true",
                    help="try each covisibility cluster of the retrieved images, keep the pose with "
                         "most inliers (hloc; default: all retrieved images at once)")
@@ -202,15 +208,29 @@ def add_localization_arguments(parser: argparse.ArgumentParser, query_pairs_defa
                    help="write the best retrieved db image's pose for failed queries (default: "
                         "leave them out of the submission; they are listed in the report)")
     g.add_argument("--seed", type=int, default=0, help="RANSAC / retrieval seed (default: 0)")
-    g.add_argument("--thresholds", default="aachen",
+    g.add_argument("--thresholds", type=thresholds_arg, default="aachen",
                    help="recall thresholds: 'aachen' = (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) "
-                        "(default), 'paper' = (0.25, 2), (0.5, 5), (1, 10), or 'M,DEG M,DEG ...'")
+                        f"(default), 'paper' = (0.25, 2), (0.5, 5), (1, 10), or {THRESHOLDS_HELP}")
     g.add_argument("--overwrite", action="store_true",
                    help="recompute matches and the triangulation (default: reuse them)")
     g.add_argument("--no-estimate", action="store_true",
                    help="do not time the first pairs before matching (default: log the planned pair "
                         "count and the estimated matching time)")
     add_logging_arguments(g, "debug logging (tracebacks of input errors)")
+
+
+THRESHOLDS_HELP = "'M,DEG M,DEG ...' (M finite > 0, DEG in (0, 180])"
+
+
+def thresholds_arg(text: str) -> str:
+    """An argparse type: ``text`` when :func:`sgformer_hloc.localization.parse_thresholds` takes it."""
+    from .localization import parse_thresholds
+
+    try:
+        parse_thresholds(text)
+    except DatasetError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
 
 
 def localization_kwargs(args: argparse.Namespace) -> dict[str, Any]:

@@ -56,7 +56,7 @@ import pycolmap
 from . import __version__, colmap, dense, retrieval
 from . import io as hio
 from . import metrics as M
-from .datasets import validate_submission
+from .datasets import read_ground_truth, validate_submission
 from .errors import LocalizationError
 from .matching import MatchingSetup, matches_fingerprint, matching_setup, run_dense
 from .progress import progress
@@ -131,11 +131,11 @@ def read_queries(paths: str | Path | Sequence[str | Path]) -> Queries:
     source: dict[str, Path] = {}
     bad: list[str] = []
     for path in files:
-        for lineno, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        for lineno, raw in enumerate(hio.read_text(path, "query list").splitlines(), 1):
             line = raw.strip()
             if not line or line.startswith("#"):
                 continue
-            parts = line.split()
+            parts = hio.split_quoted(line) or []  # a name with spaces is double-quoted
             where = f"{path}:{lineno}"
             if len(parts) < 5:
                 bad.append(f"  {where}: expected 'name MODEL WIDTH HEIGHT params...', got {raw!r}")
@@ -506,15 +506,20 @@ def fill_failed_poses(results: dict[str, dict], rec: pycolmap.Reconstruction) ->
 def parse_thresholds(text: str | Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
     """``aachen`` | ``paper`` | ``"0.25,2 0.5,5 5,10"`` -> ((m, deg), ...)."""
     if not isinstance(text, str):
-        return tuple((float(a), float(b)) for a, b in text)
-    if text in THRESHOLD_SETS:
+        out = tuple((float(a), float(b)) for a, b in text)
+    elif text in THRESHOLD_SETS:
         return THRESHOLD_SETS[text]
-    try:
-        out = tuple(tuple(float(v) for v in item.split(",")) for item in text.replace(";", " ").split())
-    except ValueError:
-        out = ()
-    if not out or any(len(t) != 2 for t in out):
-        raise LocalizationError(f"--thresholds takes 'aachen', 'paper' or 'M,DEG M,DEG ...', not {text!r}")
+    else:
+        try:
+            out = tuple(tuple(float(v) for v in item.split(",")) for item in text.replace(";", " ").split())
+        except ValueError:
+            out = ()
+        if not out or any(len(t) != 2 for t in out):
+            raise LocalizationError(f"--thresholds takes 'aachen', 'paper' or 'M,DEG M,DEG ...', not {text!r}")
+    bad = [t for t in out if not (0 < t[0] < np.inf and 0 < t[1] <= 180)]
+    if bad:
+        raise LocalizationError(f"--thresholds {text!r}: each needs a finite distance > 0 and an angle in "
+                                f"(0, 180] degrees, not {', '.join(f'{m:g},{d:g}' for m, d in bad)}")
     return out  # type: ignore[return-value]
 
 
@@ -533,7 +538,7 @@ def evaluate(submission: Path, ground_truth: Path | Mapping[str, np.ndarray],
     :class:`Queries`, ``{name: condition}`` or names (one condition, ``all``). ``scale``
     multiplies the position thresholds (arbitrary units, :func:`sgformer_hloc.aachen.score`)."""
     estimates = M.read_pose_file(submission)
-    gt = M.read_pose_file(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
+    gt = read_ground_truth(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
     gt_base = {Path(n).name: T for n, T in gt.items()}
     condition = query_conditions(queries)
     without = [n for n in condition if Path(n).name not in gt_base]

@@ -367,8 +367,8 @@ def write_pose_file(path: str | Path, poses: Mapping[str, np.ndarray]) -> Path:
 def read_pose_file(path: str | Path) -> dict[str, np.ndarray]:
     r"""Read a ``name qw qx qy qz tx ty tz`` file into ``{name: 4x4 world-to-camera}``."""
     poses = {}
-    for line in Path(path).read_text().splitlines():
-        parts = line.split()
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        parts = line.rsplit(maxsplit=7)  # a name may hold spaces, the numbers may not
         if not parts or line.lstrip().startswith("#"):
             continue
         if len(parts) != 8:
