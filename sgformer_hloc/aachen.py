@@ -234,7 +234,7 @@ def _image_size(path: Path) -> tuple[int, int]:
         from PIL import Image
 
         with Image.open(path) as im:
-            im.verify()  # the header alone would pass a truncated or garbage body
+            im.load()  # decoded: the header alone would pass a truncated body
             return im.size
     except ImportError:  # pragma: no cover - PIL ships with matplotlib
         from sgformer_hloc.images import read_image

@@ -217,15 +217,15 @@ def parse_pairs(path: str | Path) -> list[Pair]:
                 continue
             names = split_quoted(line)
             if names is None or len(names) != 2 or not all(names):
-                bad.append(f"  line {lineno}: {raw.rstrip()!r}")
+                bad.append(f"line {lineno}: {raw.rstrip()!r}")
                 continue
             pairs.append((names[0], names[1]))
     if bad:
-        shown = "\n".join(bad[:20]) + (f"\n  ... and {len(bad) - 20} more" if len(bad) > 20 else "")
+        shown = "; ".join(bad[:10]) + (f" ... and {len(bad) - 10} more" if len(bad) > 10 else "")
         raise PairsFileError(
-            f"{path}: {len(bad)} line(s) do not hold exactly two image names. Each line must be "
-            "'name0 name1'; write a name that contains spaces in double quotes, e.g. "
-            f"'\"my image.jpg\" other.jpg':\n{shown}")
+            f"{path}: {len(bad)} line(s) do not hold exactly two image names ({shown}). Each line must "
+            "be 'name0 name1'; write a name that contains spaces in double quotes, e.g. "
+            "'\"my image.jpg\" other.jpg'")
     return pairs
 
 

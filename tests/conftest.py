@@ -7,8 +7,10 @@ optional packages (torchvision, the baseline wheels) were not installed.
 
 import importlib
 import importlib.abc
+import importlib.util
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -30,13 +32,22 @@ if _HIDDEN:
     sys.meta_path.insert(0, _Hide(_HIDDEN))
 
 
+CHECKOUT_PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
+
+
 def load_job(name: str):
     """A pipeline module: the installed ``sgformer_hloc.pipelines`` (plain ``pytest``), else the
-    checkout's ``pipelines`` (``python -m pytest`` from the repo root without an install)."""
+    checkout's ``pipelines`` (``python -m pytest`` from the repo root without an install, or when
+    the installed one is another checkout's: an editable install elsewhere must not stand in for
+    the jobs of the checkout under test)."""
     try:
-        return importlib.import_module(f"sgformer_hloc.pipelines.{name}")
+        spec = importlib.util.find_spec("sgformer_hloc.pipelines")
     except ModuleNotFoundError:
+        spec = None
+    places = [Path(p).resolve() for p in (spec.submodule_search_locations or [])] if spec else []
+    if spec is None or (CHECKOUT_PIPELINES.is_dir() and CHECKOUT_PIPELINES not in places):
         return importlib.import_module(f"pipelines.{name}")
+    return importlib.import_module(f"sgformer_hloc.pipelines.{name}")
 
 
 @pytest.fixture
