@@ -386,7 +386,8 @@ def _pose_lines(path: Path, what: str, comments: bool) -> Iterator[tuple[int, st
 
 def _problems(path: Path, what: str, problems: list[str]) -> str:
     more = f" (and {len(problems) - 10} more)" if len(problems) > 10 else ""
-    return f"{path} is not a valid {what} ({len(problems)} problems): " + "; ".join(problems[:10]) + more
+    n = len(problems)
+    return f"{path} is not a valid {what} ({n} problem{'s' if n > 1 else ''}): " + "; ".join(problems[:10]) + more
 
 
 def read_ground_truth(path: str | Path) -> dict[str, np.ndarray]:

@@ -278,11 +278,11 @@ def test_09_posed_numeric_options(capsys, argv, option):
 
 @pytest.mark.parametrize("argv, option", [
     (["--min-pairs=-1"], "--min-pairs"), (["--num-pairs", "0"], "--num-pairs"),
-    (["--overlap=-1", "5"], "--overlap"), (["--min-registered=-1"], "--min-registered"),
+    (["--overlap", "-1", "5"], "--overlap"), (["--min-registered=-1"], "--min-registered"),
     (["--max-reprojection", "nan"], "--max-reprojection"), (["--min-angle", "180"], "--min-angle"),
 ])
 def test_09_build_posed_numeric_options(capsys, argv, option):
-    bad_option(capsys, BP.cli, ["--sfm", "x", "--images", "y", "--out", "z"] + argv, option)
+    bad_option(capsys, BP.cli, ["--sfm", "x", "--images", "y", "--out", "z"] + argv, option, "out of range")
 
 
 def test_09_build_posed_overlap_order(tmp_path):
