@@ -57,7 +57,7 @@ DEFAULTS: dict[str, Any] = {
         "max_minutes": None,  # graceful stop (checkpoint) after this wall time
         "ckpt_every": 1000,
         "keep_checkpoints": False,  # also keep step_XXXXXXX.pt copies
-        "stage_steps": None,  # stop after this many steps of this run (a campaign stage); the schedule spans max_steps
+        "stage_steps": None,  # stop at the next multiple of this step count (a campaign stage); the schedule spans max_steps
         "campaign": None,  # a file kept in the repository: each stage's last.pt is copied there, and a run
         # with resume "auto" and no OUT/last.pt resumes from it (a campaign that survives a new machine)
         "stem_cache": True,  # a stem model's maps of fixed views: True (OUT/stem_cache), a folder, or false

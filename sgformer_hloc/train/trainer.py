@@ -539,7 +539,9 @@ class Trainer:
         start_time = time.time()
         max_seconds = float(t["max_minutes"]) * 60 if t["max_minutes"] else None
         reason = "finished" if self.step >= self.max_steps else ""
-        stage_end = self.step + int(t["stage_steps"]) if t["stage_steps"] else None
+        # stages end on multiples of stage_steps (1,000, 2,000, ...), so that a recipe and its
+        # control are compared at the same steps however often a stage was interrupted and resumed
+        stage_end = (self.step // int(t["stage_steps"]) + 1) * int(t["stage_steps"]) if t["stage_steps"] else None
         bar = None
         in_update = False
         try:
