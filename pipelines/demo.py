@@ -36,6 +36,7 @@ from pathlib import Path
 
 import sgformer_hloc
 from sgformer_hloc import aachen, jobs, localization, matching, synthetic, viz
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
 from sgformer_hloc.errors import LocalizationError
@@ -45,6 +46,8 @@ logger = logging.getLogger("sgformer_hloc.pipelines.demo")
 
 JOB = "demo"
 WORLD_FORMAT = 1
+#: ``--db-arc``: degrees of the db ring, a full turn at most
+DB_ARC = A.finite_float_in(0.0, 360.0, lo_open=True)
 
 
 def render_world(root: Path, num_db: int = 30, num_day: int = 20, num_night: int = 20,
@@ -225,14 +228,20 @@ def cli(argv: list[str] | None = None) -> dict:
                              "optional wheels, README 'Baselines') on the same world: one more column each")
     parser.add_argument("--matchers", default="sgformer,sift",
                         help="comma-separated, compared on the same world (default: sgformer,sift)")
-    parser.add_argument("--num-db", type=int, default=30, help="db views (default: 30)")
-    parser.add_argument("--num-day", type=int, default=20, help="day queries (default: 20)")
-    parser.add_argument("--num-night", type=int, default=20, help="night queries (default: 20)")
+    parser.add_argument("--num-db", type=A.positive_int, default=30,
+                        help=A.range_help(A.positive_int, "db views (default: 30)"))
+    parser.add_argument("--num-day", type=A.positive_int, default=20,
+                        help=A.range_help(A.positive_int, "day queries (default: 20)"))
+    parser.add_argument("--num-night", type=A.positive_int, default=20,
+                        help=A.range_help(A.positive_int, "night queries (default: 20)"))
     parser.add_argument("--image-size", default="320x240", help="WIDTHxHEIGHT (default: 320x240)")
-    parser.add_argument("--db-arc", type=float, default=360.0,
-                        help="arc of the db ring in degrees (default: 360; smaller for small worlds)")
-    parser.add_argument("--num-covis", type=int, default=5, help="db pairs per db image (default: 5)")
-    parser.add_argument("--num-loc", type=int, default=3, help="db images per query (default: 3)")
+    parser.add_argument("--db-arc", type=DB_ARC, default=360.0,
+                        help=A.range_help(DB_ARC, "arc of the db ring in degrees (default: 360; smaller for "
+                                                  "small worlds)"))
+    parser.add_argument("--num-covis", type=A.positive_int, default=5,
+                        help=A.range_help(A.positive_int, "db pairs per db image (default: 5)"))
+    parser.add_argument("--num-loc", type=A.positive_int, default=3,
+                        help=A.range_help(A.positive_int, "db images per query (default: 3)"))
     parser.add_argument("--retrieval", choices=["covisibility", "vlad", "bow"], default="covisibility",
                         help="query pairs: the rendered covisibility list (NetVLAD stand-in, default) "
                              "or the built-in retrieval")

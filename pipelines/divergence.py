@@ -46,6 +46,7 @@ import numpy as np
 from matplotlib.patches import Ellipse
 from tqdm import tqdm
 
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import datasets, jobs, viz
 from sgformer_hloc import divergence as D
 from sgformer_hloc import evaluation as E
@@ -60,6 +61,8 @@ logger = logging.getLogger("sgformer_hloc.pipelines.divergence")
 JOB = "divergence"
 RESIZE_MAX = 832
 MAX_PAIRS = 10
+#: ``--eps``: a confidence above zero
+CONFIDENCE = A.finite_float_in(0.0, 1.0, lo_open=True)
 FIGURE_SIDE = 480
 INDICATORS = (("hcr", "HCR", 3), ("ea", "ea (px²)", 0), ("one_sigma", "1Sig", 3), ("md2c", "md2c (px)", 1))
 
@@ -368,16 +371,19 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--image-dir", type=Path, default=None,
                         help="folder the names of a pairs file are relative to (default: the file's folder)")
     jobs.add_evaluation_arguments(parser)
-    parser.add_argument("--max-pairs", type=int, default=MAX_PAIRS,
-                        help="analyse at most N pairs (default: 10; 0 = all)")
+    parser.add_argument("--max-pairs", type=A.nonnegative_int, default=MAX_PAIRS,
+                        help=A.range_help(A.nonnegative_int, "analyse at most N pairs (default: 10; 0 = all)"))
     parser.add_argument("--resize-max", type=parse_resize_max, default=RESIZE_MAX,
                         help=f"given to the networks: {RESIZE_MAX_HELP} (default: {RESIZE_MAX})")
-    parser.add_argument("--hcr-threshold", type=float, default=D.HCR_THRESHOLD, help="T of HCR (default: 0.2)")
-    parser.add_argument("--centre-threshold", type=float, default=D.CENTRE_THRESHOLD,
-                        help="pixels above it define the ellipse centre (default: 0.8)")
-    parser.add_argument("--eps", type=float, default=D.EPS, help="'non-zero' confidence for the PCA points (0.01)")
+    parser.add_argument("--hcr-threshold", type=A.unit_interval, default=D.HCR_THRESHOLD,
+                        help=A.range_help(A.unit_interval, "T of HCR (default: 0.2)"))
+    parser.add_argument("--centre-threshold", type=A.unit_interval, default=D.CENTRE_THRESHOLD,
+                        help=A.range_help(A.unit_interval, "pixels above it define the ellipse centre (default: 0.8)"))
+    parser.add_argument("--eps", type=CONFIDENCE, default=D.EPS,
+                        help=A.range_help(CONFIDENCE, "'non-zero' confidence for the PCA points (0.01)"))
     parser.add_argument("--unweighted", action="store_true", help="count points instead of weighting by confidence")
-    parser.add_argument("--figure-pairs", type=int, default=3, help="pairs drawn under heatmaps/ (default: 3)")
+    parser.add_argument("--figure-pairs", type=A.nonnegative_int, default=3,
+                        help=A.range_help(A.nonnegative_int, "pairs drawn under heatmaps/ (default: 3)"))
     args = jobs.parse_job_args(parser, argv)
     out = jobs.run_cli(JOB, lambda: main(args.outputs, args.methods, args.dataset, args.pairs, args.scene_info,
                                          args.image_dir, args.max_pairs or None, args.resize_max, args.match_threshold,

@@ -34,6 +34,7 @@ from typing import Sequence
 import numpy as np
 from tqdm import tqdm
 
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import datasets, jobs, viz
 from sgformer_hloc import evaluation as E
 from sgformer_hloc import geometry as geo
@@ -230,10 +231,12 @@ def cli(argv: list[str] | None = None) -> dict:
     parser.add_argument("--dataset", type=Path, required=True,
                         help="HPatches-sequences-release folder (i_*/ and v_*/ with 1..6.ppm and H_1_k)")
     jobs.add_evaluation_arguments(parser)
-    parser.add_argument("--short-side", type=int, default=SHORT_SIDE, help="shorter image side (default: 480)")
+    parser.add_argument("--short-side", type=A.positive_int, default=SHORT_SIDE,
+                        help=A.range_help(A.positive_int, "shorter image side (default: 480)"))
     parser.add_argument("--keep-oversized", action="store_true",
                         help="keep the 8 sequences D2-Net drops (> 1600x1200); default: skip them")
-    parser.add_argument("--max-sequences", type=int, default=None, help="only the first N sequences (default: all)")
+    parser.add_argument("--max-sequences", type=A.positive_int, default=None,
+                        help=A.range_help(A.positive_int, "only the first N sequences (default: all)"))
     args = jobs.parse_job_args(parser, argv)
     out = jobs.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.short_side,
                                          keep_oversized=args.keep_oversized, match_threshold=args.match_threshold,

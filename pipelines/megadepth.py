@@ -46,6 +46,7 @@ from typing import Sequence
 
 import numpy as np
 
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import datasets, jobs, viz
 from sgformer_hloc import evaluation as E
 from sgformer_hloc import io as hio
@@ -193,9 +194,11 @@ def cli(argv: list[str] | None = None) -> dict:
                              "sub-folders, then *.npz there)")
     jobs.add_evaluation_arguments(parser)
     jobs.add_pose_arguments(parser, RESIZE_MAX)
-    parser.add_argument("--max-pairs", type=int, default=None, help="only the first N pairs with images (default: all)")
-    parser.add_argument("--figure-pairs", type=int, default=3,
-                        help="pairs drawn in matches.png, evenly spread over the evaluated ones (default: 3)")
+    parser.add_argument("--max-pairs", type=A.positive_int, default=None,
+                        help=A.range_help(A.positive_int, "only the first N pairs with images (default: all)"))
+    parser.add_argument("--figure-pairs", type=A.nonnegative_int, default=3,
+                        help=A.range_help(A.nonnegative_int, "pairs drawn in matches.png, evenly spread over the "
+                                                             "evaluated ones (default: 3)"))
     args = jobs.parse_job_args(parser, argv)
     out = jobs.run_cli(JOB, lambda: main(args.dataset, args.outputs, args.methods, args.scene_info, args.resize_max,
                                          args.match_threshold, args.ransac_thresh, args.cache, args.device,

@@ -37,7 +37,8 @@ def main(scene: str | Path, out: str | Path, units: str = "arbitrary", link: boo
 def cli(argv: list[str] | None = None) -> dict:
     """``python -m pipelines.posed_to_aachen``: :func:`main` with the command-line options."""
     parser = jobs.job_parser(
-        JOB, __doc__, "Writes OUT/images_upright/{db,query/day/posed}/, OUT/3D-models/aachen_v_1_1/*.txt, "
+        JOB, __doc__, "Writes OUT/images_upright/{db,query/day/posed}/, OUT/3D-models/aachen_v_1_1/*.txt "
+                      "(*.bin when a db name holds whitespace), "
                       "OUT/queries/day_time_queries_with_intrinsics.txt, OUT/ground_truth/query_poses.txt "
                       "and OUT/ground_truth/conversion.json.")
     parser.add_argument("--scene", type=Path, required=True,

@@ -87,6 +87,7 @@ import numpy as np
 
 import sgformer_hloc  # before pycolmap: the package binds the zlib users first (its __init__)
 import pycolmap
+from sgformer_hloc import argtypes as A
 from sgformer_hloc import colmap, datasets, jobs, localization, matching, retrieval, viewgraph, viz
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import io as hio
@@ -100,6 +101,8 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".bmp", ".tif", ".t
 PAIR_STRATEGIES = ("auto", "exhaustive", "sequential", "retrieval")
 PAIR_FILTERS = ("rotations", "none")
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "frames.bin", "rigs.bin")
+#: ``--num-threads``: COLMAP reads -1 and 0 as every core
+NUM_THREADS = A.int_in(-1)
 
 
 class ReconstructionError(LocalizationError):
@@ -1027,7 +1030,8 @@ def cli(argv: list[str] | None = None) -> dict:
     g.add_argument("--preset", choices=["tiny", "outdoor"], default=None,
                    help="with no --weights: randomly initialised weights (pipeline tests only)")
     g.add_argument("--conf", default="sgformer", help="dense conf (default: sgformer, 1 px cells)")
-    g.add_argument("--max-kps", type=int, default=8192, help="keypoints kept per image (default: 8192)")
+    g.add_argument("--max-kps", type=A.positive_int, default=8192,
+                   help=A.range_help(A.positive_int, "keypoints kept per image (default: 8192)"))
     g.add_argument("--resize-max", type=parse_resize_max, default=None,
                    help=f"given to the matcher: {RESIZE_MAX_HELP} (default: the conf's, 1024)")
     g.add_argument("--rotation-tta", action="store_true",
@@ -1036,9 +1040,12 @@ def cli(argv: list[str] | None = None) -> dict:
     g = parser.add_argument_group("pairs")
     g.add_argument("--pairs", choices=PAIR_STRATEGIES, default="auto",
                    help="auto (default): exhaustive up to --exhaustive-max images, else retrieval")
-    g.add_argument("--exhaustive-max", type=int, default=40, help="default: 40")
-    g.add_argument("--num-matched", type=int, default=20, help="retrieval: pairs per image (default: 20)")
-    g.add_argument("--overlap", type=int, default=10, help="sequential: successors per image (default: 10)")
+    g.add_argument("--exhaustive-max", type=A.nonnegative_int, default=40,
+                   help=A.range_help(A.nonnegative_int, "auto: images up to which pairs are exhaustive (default: 40)"))
+    g.add_argument("--num-matched", type=A.positive_int, default=20,
+                   help=A.range_help(A.positive_int, "retrieval: pairs per image (default: 20)"))
+    g.add_argument("--overlap", type=A.positive_int, default=10,
+                   help=A.range_help(A.positive_int, "sequential: successors per image (default: 10)"))
     g.add_argument("--loop", action="store_true", help="sequential: close the ring (last with first)")
     g = parser.add_argument_group("mapping")
     g.add_argument("--mapper", choices=MAPPERS, default="incremental",
@@ -1059,12 +1066,13 @@ def cli(argv: list[str] | None = None) -> dict:
                         "rotation disagrees with the consensus of all pairs (wrong pairs of symmetric "
                         "scenes that fold the model); none: map every verified pair")
     g.add_argument("--seed", type=int, default=0, help="seed of RANSAC and mapping (default: 0)")
-    g.add_argument("--max-attempts", type=int, default=3,
-                   help="incremental mapping attempts from different initial pairs while images are missing "
-                        "(default: 3)")
-    g.add_argument("--num-threads", type=int, default=1,
-                   help="threads of mapping and of SIFT extraction / matching / verification (default: 1, "
-                        "deterministic; more is faster, not reproducible)")
+    g.add_argument("--max-attempts", type=A.positive_int, default=3,
+                   help=A.range_help(A.positive_int, "incremental mapping attempts from different initial pairs "
+                                                     "while images are missing (default: 3)"))
+    g.add_argument("--num-threads", type=NUM_THREADS, default=1,
+                   help=A.range_help(NUM_THREADS, "threads of mapping and of SIFT extraction / matching / "
+                                                  "verification (default: 1, deterministic; more is faster, not "
+                                                  "reproducible; -1 or 0: every core, COLMAP's convention)"))
     parser.add_argument("--reference", type=Path, default=None,
                         help="reference cameras: a COLMAP model folder, a Middlebury *_par.txt, or a posed "
                              "scene's cameras.txt (or its folder); camera errors after similarity alignment")

@@ -321,8 +321,9 @@ def posed_to_aachen(scene: str | Path, out: str | Path, units: str = "arbitrary"
 
     - ``images_upright/db/<name>`` (database views, :func:`split_posed_views`) and
       ``images_upright/query/day/posed/<name>`` (queries), copied (``link``: symbolic links);
-    - ``3D-models/aachen_v_1_1/{cameras,images,points3D}.txt``: a COLMAP text model of the db
-      views with their true poses and no 3D points (one PINHOLE camera per image, principal point
+    - ``3D-models/aachen_v_1_1/``: a COLMAP model of the db views with their true poses and no 3D
+      points, text (``*.txt``), or binary (``*.bin``) when a db name holds whitespace (the text
+      format cuts a name at its first space) (one PINHOLE camera per image, principal point
       in COLMAP's pixel frame: the posed format's OpenCV cx, cy + 0.5);
     - ``queries/day_time_queries_with_intrinsics.txt`` (``name PINHOLE W H fx fy cx cy``);
     - ``ground_truth/query_poses.txt``: the true query poses (``basename qw qx qy qz tx ty tz``,

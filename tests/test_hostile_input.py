@@ -20,6 +20,7 @@ import pytest
 from sgformer_hloc import aachen, datasets, synthetic
 from sgformer_hloc import geometry as geo
 from sgformer_hloc import metrics as M
+from sgformer_hloc.dense import __main__ as dense_cli
 from sgformer_hloc.errors import DatasetError
 from sgformer_hloc.train.data import scene as train_scene
 
@@ -27,6 +28,10 @@ from conftest import load_job
 
 AJ = load_job("aachen")
 BP = load_job("build_posed")
+DM = load_job("demo")
+DV = load_job("divergence")
+HP = load_job("hpatches")
+MD = load_job("megadepth")
 P2A = load_job("posed_to_aachen")
 PJ = load_job("posed")
 Rc = load_job("reconstruct")
@@ -283,6 +288,51 @@ def test_09_posed_numeric_options(capsys, argv, option):
 ])
 def test_09_build_posed_numeric_options(capsys, argv, option):
     bad_option(capsys, BP.cli, ["--sfm", "x", "--images", "y", "--out", "z"] + argv, option, "out of range")
+
+
+@pytest.mark.parametrize("argv, option", [
+    (["--max-kps", "0"], "--max-kps"), (["--exhaustive-max=-1"], "--exhaustive-max"),
+    (["--num-matched", "0"], "--num-matched"), (["--overlap", "0"], "--overlap"),
+    (["--max-attempts", "0"], "--max-attempts"), (["--num-threads=-2"], "--num-threads"),
+    (["--num-threads", "x"], "--num-threads"),
+])
+def test_09_reconstruct_numeric_options(capsys, argv, option):
+    needle = "is not an integer" if argv[-1] == "x" else "out of range"
+    bad_option(capsys, Rc.cli, ["--images", "x", "--outputs", "y"] + argv, option, needle)
+
+
+@pytest.mark.parametrize("job, argv, option", [
+    ("hpatches", ["--dataset", "d", "--short-side", "0"], "--short-side"),
+    ("hpatches", ["--dataset", "d", "--max-sequences=-1"], "--max-sequences"),
+    ("megadepth", ["--dataset", "d", "--max-pairs", "0"], "--max-pairs"),
+    ("megadepth", ["--dataset", "d", "--figure-pairs=-1"], "--figure-pairs"),
+    ("divergence", ["--dataset", "d", "--max-pairs=-1"], "--max-pairs"),
+    ("divergence", ["--dataset", "d", "--hcr-threshold", "1.5"], "--hcr-threshold"),
+    ("divergence", ["--dataset", "d", "--centre-threshold", "nan"], "--centre-threshold"),
+    ("divergence", ["--dataset", "d", "--eps", "0"], "--eps"),
+    ("divergence", ["--dataset", "d", "--figure-pairs=-3"], "--figure-pairs"),
+    ("demo", ["--num-db", "0"], "--num-db"), ("demo", ["--num-night=-1"], "--num-night"),
+    ("demo", ["--db-arc", "inf"], "--db-arc"), ("demo", ["--db-arc", "0"], "--db-arc"),
+    ("demo", ["--num-covis", "0"], "--num-covis"), ("demo", ["--num-loc=-2"], "--num-loc"),
+    ("dense", ["--pairs", "p", "--images", "i", "--max-error", "0"], "--max-error"),
+    ("dense", ["--pairs", "p", "--images", "i", "--cell-size", "nan"], "--cell-size"),
+    ("dense", ["--pairs", "p", "--images", "i", "--num-workers=-1"], "--num-workers"),
+])
+def test_09_evaluation_job_numeric_options(capsys, job, argv, option):
+    cli = {"hpatches": HP.cli, "megadepth": MD.cli, "divergence": DV.cli, "demo": DM.cli, "dense": dense_cli.cli}[job]
+    outputs = [] if job in ("demo", "dense") else ["--outputs", "o"]
+    bad_option(capsys, cli, argv + outputs, option, "out of range")
+
+
+def test_09_job_ranges_are_in_the_help(capsys):
+    for cli in (Rc.cli, HP.cli, MD.cli, DV.cli, DM.cli, dense_cli.cli):
+        with pytest.raises(SystemExit):
+            cli(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for part in ("keypoints kept per image (default: 8192); an integer >= 1", "an integer >= -1",
+                 "shorter image side (default: 480); an integer >= 1", "T of HCR (default: 0.2); a number in [0, 1]",
+                 "a number in (0, 1]", "a number in (0, 360]", "0: decode in the process); an integer >= 0"):
+        assert part in text, part
 
 
 def test_09_build_posed_overlap_order(tmp_path):

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from .. import argtypes as A
 from .. import dense, jobs
 from .. import io as hio
 from ..matching import matching_setup
@@ -59,15 +60,18 @@ def cli(argv: Sequence[str] | None = None) -> tuple[Path, Path]:
     parser.add_argument("--max-kps", default="8192",
                         help="keypoints kept per built image (default 8192, hloc's reference pass); "
                              "'none': no top-k, queries stay unquantized (hloc's localization pass)")
-    parser.add_argument("--max-error", type=float, default=None, help="quantization: sub-bin size in px (default: the conf's)")
-    parser.add_argument("--cell-size", type=float, default=None, help="quantization: cell size in px (default: the conf's)")
+    parser.add_argument("--max-error", type=A.positive_float, default=None,
+                        help=A.range_help(A.positive_float, "quantization: sub-bin size in px (default: the conf's)"))
+    parser.add_argument("--cell-size", type=A.positive_float, default=None,
+                        help=A.range_help(A.positive_float, "quantization: cell size in px (default: the conf's)"))
     parser.add_argument("--overwrite", action="store_true", help="recompute pairs that are already stored")
     parser.add_argument("--rotation-tta", action="store_true",
                         help="SGFormer on each pair and on image 1 rotated by 180 deg, the orientation with "
                              "more matches wins")
-    parser.add_argument("--num-workers", type=int, default=None,
-                        help="image-decoding workers per process (default: the cores per process minus 1, "
-                             "at least 1; used on runs of 16 pairs or more)")
+    parser.add_argument("--num-workers", type=A.nonnegative_int, default=None,
+                        help=A.range_help(A.nonnegative_int, "image-decoding workers per process (default: the "
+                                                             "cores per process minus 1, at least 1; used on runs "
+                                                             "of 16 pairs or more; 0: decode in the process)"))
     parser.add_argument("--device", default=None,
                         help="torch device (default: cuda if available, else cpu; with torchrun cuda:LOCAL_RANK)")
     parser.add_argument("--stats", type=Path, default=None,
