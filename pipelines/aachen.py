@@ -38,10 +38,9 @@ def cli(argv: list[str] | None = None) -> dict:
     parser = jobs.job_parser(
         JOB, __doc__, "Outputs in OUTPUTS: sfm_nvm/ (v1.0 conversion), pairs-db-covisK.txt, feats_/matches- "
                       "HDF5 (hloc layout), sfm_<conf>/ (triangulated model), Aachen-v<version>_<matcher>_"
-                      "<retrieval>.txt (submission) and its _report.json.")
-    parser.add_argument("--dataset", type=Path, required=True,
-                        help="Aachen-Day-Night folder (images_upright/, queries/, 3D-models/)")
-    parser.add_argument("--outputs", type=Path, required=True, help="output folder")
+                      "<retrieval>.txt (submission) and its _report.json.",
+        paths={"--dataset": "Aachen-Day-Night folder (images_upright/, queries/, 3D-models/)",
+               "--outputs": "output folder"})
     parser.add_argument("--version", choices=["auto", "1.0", "1.1"], default="auto",
                         help="dataset version (default: auto, from the 3D-models folder)")
     parser.add_argument("--ground-truth", type=Path, default=None,

@@ -35,10 +35,11 @@ import time
 from pathlib import Path
 
 import sgformer_hloc
-from sgformer_hloc import aachen, jobs, localization, matching, synthetic, viz
+from sgformer_hloc import aachen, jobs, matching, synthetic, viz
 from sgformer_hloc import argtypes as A
 from sgformer_hloc import io as hio
 from sgformer_hloc import metrics as M
+from sgformer_hloc import submissions
 from sgformer_hloc.errors import LocalizationError
 from sgformer_hloc.images import read_image
 
@@ -141,7 +142,7 @@ def main(outputs: str | Path = "sgformer_demo", weights: str | Path | None = "de
     """Run the demo; returns ``{"table", "reports", ...}`` (also ``demo_report.json``)."""
     t_start = time.perf_counter()
     outputs = Path(outputs)
-    thresholds = localization.parse_thresholds(thresholds)
+    thresholds = submissions.parse_thresholds(thresholds)
     unknown = [m for m in matchers_list if m not in matching.MATCHER_NAMES]
     if unknown or not matchers_list:
         raise LocalizationError(f"--matchers takes a comma-separated subset of {matching.MATCHER_NAMES}, "
@@ -174,7 +175,7 @@ def main(outputs: str | Path = "sgformer_demo", weights: str | Path | None = "de
     first = max(reports.values(), key=lambda r: r["reference"]["num_points3D"])
     import pycolmap
 
-    gt = {n: T for n, T in M.read_pose_file(world["ground_truth"]).items()}
+    gt = submissions.read_ground_truth(world["ground_truth"])
     extra = {"true query poses": {n: T[:3, :4] for n, T in gt.items()}}
     for label, r in reports.items():
         est = M.read_pose_file(r["submission"])
@@ -228,20 +229,15 @@ def cli(argv: list[str] | None = None) -> dict:
                              "optional wheels, README 'Baselines') on the same world: one more column each")
     parser.add_argument("--matchers", default="sgformer,sift",
                         help="comma-separated, compared on the same world (default: sgformer,sift)")
-    parser.add_argument("--num-db", type=A.positive_int, default=30,
-                        help=A.range_help(A.positive_int, "db views (default: 30)"))
-    parser.add_argument("--num-day", type=A.positive_int, default=20,
-                        help=A.range_help(A.positive_int, "day queries (default: 20)"))
-    parser.add_argument("--num-night", type=A.positive_int, default=20,
-                        help=A.range_help(A.positive_int, "night queries (default: 20)"))
+    counts = {"--num-db": (30, "db views"), "--num-day": (20, "day queries"), "--num-night": (20, "night queries"),
+              "--num-covis": (5, "db pairs per db image"), "--num-loc": (3, "db images per query")}
+    for flag, (default, what) in counts.items():
+        parser.add_argument(flag, type=A.positive_int, default=default,
+                            help=A.range_help(A.positive_int, f"{what} (default: {default})"))
     parser.add_argument("--image-size", default="320x240", help="WIDTHxHEIGHT (default: 320x240)")
     parser.add_argument("--db-arc", type=DB_ARC, default=360.0,
                         help=A.range_help(DB_ARC, "arc of the db ring in degrees (default: 360; smaller for "
                                                   "small worlds)"))
-    parser.add_argument("--num-covis", type=A.positive_int, default=5,
-                        help=A.range_help(A.positive_int, "db pairs per db image (default: 5)"))
-    parser.add_argument("--num-loc", type=A.positive_int, default=3,
-                        help=A.range_help(A.positive_int, "db images per query (default: 3)"))
     parser.add_argument("--retrieval", choices=["covisibility", "vlad", "bow"], default="covisibility",
                         help="query pairs: the rendered covisibility list (NetVLAD stand-in, default) "
                              "or the built-in retrieval")

@@ -36,10 +36,9 @@ def cli(argv: list[str] | None = None) -> dict:
     """``python -m pipelines.localize``: :func:`main` with the command-line options."""
     parser = jobs.job_parser(
         JOB, __doc__, "Outputs in OUTPUTS: pairs files, feats_/matches- HDF5 (hloc layout), sfm_<conf>/ "
-                      "(triangulated model), <name>.txt (submission), <name>_report.json.")
-    parser.add_argument("--reference", type=Path, required=True, help="COLMAP model folder (reference poses)")
-    parser.add_argument("--images", type=Path, required=True,
-                        help="image folder that db and query names are relative to")
+                      "(triangulated model), <name>.txt (submission), <name>_report.json.",
+        paths={"--reference": "COLMAP model folder (reference poses)",
+               "--images": "image folder that db and query names are relative to"})
     parser.add_argument("--queries", nargs="+", required=True,
                         help="queries-with-intrinsics list(s) or glob(s), 'name MODEL W H params...'")
     parser.add_argument("--outputs", type=Path, required=True, help="output folder")

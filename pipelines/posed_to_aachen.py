@@ -40,10 +40,9 @@ def cli(argv: list[str] | None = None) -> dict:
         JOB, __doc__, "Writes OUT/images_upright/{db,query/day/posed}/, OUT/3D-models/aachen_v_1_1/*.txt "
                       "(*.bin when a db name holds whitespace), "
                       "OUT/queries/day_time_queries_with_intrinsics.txt, OUT/ground_truth/query_poses.txt "
-                      "and OUT/ground_truth/conversion.json.")
-    parser.add_argument("--scene", type=Path, required=True,
-                        help="posed scene folder (images/, cameras.txt, pairs.txt)")
-    parser.add_argument("--out", type=Path, required=True, help="the dataset folder to write")
+                      "and OUT/ground_truth/conversion.json.",
+        paths={"--scene": "posed scene folder (images/, cameras.txt, pairs.txt)",
+               "--out": "the dataset folder to write"})
     parser.add_argument("--units", choices=aachen.UNITS, default="arbitrary",
                         help="the poses' units: metric (metres, e.g. hololens_room) or arbitrary (SfM "
                              "scale, e.g. fox: the scorer scales the position thresholds by the scene "

@@ -13,10 +13,9 @@ errors. Recall at ``--thresholds`` (default Aachen's (0.25 m, 2 deg), (0.5 m, 5 
 (5 m, 10 deg)) and median errors over all queries, per condition. Scenes in arbitrary units
 (``--units arbitrary``, or ``ground_truth/conversion.json`` of ``pipelines.posed_to_aachen``):
 the position thresholds are multiplied by S / 3 m, S = the median distance between the database
-camera centres (:func:`sgformer_hloc.aachen.scene_size`), as if the scene were a 3 m room.
-The scoring is :func:`sgformer_hloc.aachen.score`, built on
-:func:`sgformer_hloc.localization.evaluate` (what the aachen and localize jobs' ``--ground-truth``
-run). Writes ``<submission stem>_score.json`` beside each submission and prints a table, one row
+camera centres (:func:`sgformer_hloc.submissions.scene_size`), as if the scene were a 3 m room.
+The scoring is :mod:`sgformer_hloc.submissions` (what the aachen and localize jobs'
+``--ground-truth`` run too), with the dataset's defaults from :func:`sgformer_hloc.aachen.score`. Writes ``<submission stem>_score.json`` beside each submission and prints a table, one row
 per submission.
 """
 
@@ -27,6 +26,7 @@ from pathlib import Path
 from sgformer_hloc import aachen, jobs
 from sgformer_hloc import argtypes as A
 from sgformer_hloc import io as hio
+from sgformer_hloc import submissions as S
 from sgformer_hloc.errors import LocalizationError
 
 JOB = "score_localization"
@@ -39,7 +39,7 @@ def main(submissions: list[str | Path], dataset: str | Path | None = None,
     """Score each submission (:func:`sgformer_hloc.aachen.score`), write ``<stem>_score.json``
     beside it; returns ``{"scores": {label: score}, "table": markdown}``. Labels default to the
     submissions' file names."""
-    labels = aachen.submission_labels(submissions, labels)
+    labels = S.submission_labels(submissions, labels)
     if report is not None and len(submissions) > 1:
         raise LocalizationError("--report goes with one submission")
     scores = {}
@@ -52,7 +52,7 @@ def main(submissions: list[str | Path], dataset: str | Path | None = None,
         hio.write_json_atomic(path, hio.jsonable(r))
         r["score_path"] = str(path)
         scores[label] = r
-    return {"scores": scores, "table": aachen.score_table(scores)}
+    return {"scores": scores, "table": S.recall_table(scores)}
 
 
 def cli(argv: list[str] | None = None) -> dict:

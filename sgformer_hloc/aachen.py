@@ -53,8 +53,14 @@ from . import geometry as geo
 from . import io as hio
 from . import localization
 from .errors import DatasetError, LocalizationError
-from .metrics import read_pose_file, write_pose_file
+from .metrics import write_pose_file
 from .matching import MatchingSetup, matching_setup
+# the scorer lives in .submissions; its names stay importable from here, where the posed-scene
+# docs (docs/localization_posed.md) name them
+from .submissions import (SCENE_SIZE_REFERENCE_M, recall_table, scaled_thresholds,  # noqa: F401
+                          scene_size, score_submission, submission_labels)
+#: the scorer's table under its former name: the one recall table (:func:`submissions.recall_table`)
+score_table = recall_table
 
 logger = logging.getLogger(__name__)
 
@@ -70,11 +76,6 @@ POSED_QUERY_FOLDER = "query/day/posed"
 #: the stamp of :func:`posed_to_aachen`'s output folders (``overwrite`` replaces only those)
 POSED_JOB = "posed_to_aachen"
 UNITS = ("metric", "arbitrary")
-#: Scenes in arbitrary units: the position thresholds are scaled by scene size / this many metres,
-#: the scene size being the median distance between the database camera centres
-#: (:func:`scene_size`); i.e. the metric thresholds are read as if the scene were a 3 m room
-#: (hololens_room, metric, has 3.24 m: its scaled thresholds are 1.08 x the metric ones).
-SCENE_SIZE_REFERENCE_M = 3.0
 
 
 class AachenLayoutError(LocalizationError):
@@ -429,125 +430,8 @@ def read_conversion(dataset: str | Path) -> dict | None:
 
 
 # =============================================================================================
-# Scoring a submission against true poses
+# Scoring a submission of an Aachen-layout dataset (the scorer itself: .submissions)
 # =============================================================================================
-def scene_size(rec: pycolmap.Reconstruction | Mapping[str, np.ndarray]) -> float:
-    """The median distance between the camera centres of the registered images of a model (or of
-    ``{name: 4x4 world-to-camera}`` poses), over all pairs: the size of a scene in its own units."""
-    if isinstance(rec, Mapping):
-        centres = np.array([-np.asarray(T)[:3, :3].T @ np.asarray(T)[:3, 3] for T in rec.values()])
-    else:
-        centres = np.array([im.projection_center() for im in rec.images.values() if im.has_pose])
-    if len(centres) < 2:
-        raise LocalizationError(f"The scene size needs at least 2 camera centres, got {len(centres)}")
-    i, j = np.triu_indices(len(centres), 1)
-    return float(np.median(np.linalg.norm(centres[i] - centres[j], axis=1)))
-
-
-def scaled_thresholds(thresholds: Sequence[tuple[float, float]], scale: float
-                      ) -> tuple[tuple[float, float], ...]:
-    """Position thresholds times ``scale``, rotation thresholds as they are."""
-    return tuple((float(m) * scale, float(d)) for m, d in thresholds)
-
-
-def score_submission(submission: str | Path, ground_truth: str | Path | Mapping[str, np.ndarray],
-                     queries: localization.Queries | Mapping[str, str] | Sequence[str] | None = None,
-                     thresholds: str | Sequence[tuple[float, float]] = "aachen", units: str = "metric",
-                     size: float | None = None, report: str | Path | Mapping | None = None) -> dict:
-    """Score a submission against true poses (:func:`sgformer_hloc.localization.evaluate`, which
-    the jobs' ``--ground-truth`` use too, plus the per-query rows and the failures): per-query
-    position / rotation errors, recall at ``thresholds`` and median errors (failures count as
-    infinite errors), per condition, and the failed queries listed.
-
-    ``units``: ``metric`` (thresholds in metres) or ``arbitrary``: the position thresholds are
-    multiplied by ``size / SCENE_SIZE_REFERENCE_M`` (``size``: :func:`scene_size` of the
-    database cameras; required then). ``report``: the localization ``*_report.json`` (default:
-    the one beside the submission, when there): a query it lists as failed is a failure even when
-    ``--fill-failed`` gave it a line (its filled pose is scored as submitted, as the benchmark
-    would), and its inlier counts join the per-query rows."""
-    submission = Path(submission)
-    thresholds = localization.parse_thresholds(thresholds)
-    gt = datasets.read_ground_truth(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
-    if units not in ("metric", "arbitrary"):
-        raise LocalizationError(f"units must be 'metric' or 'arbitrary', not {units!r}")
-    if units == "arbitrary" and not (size and size > 0):
-        raise LocalizationError("Scoring a scene in arbitrary units needs its size (median distance "
-                                "between the database camera centres)")
-    scale = size / SCENE_SIZE_REFERENCE_M if units == "arbitrary" else 1.0
-    condition = localization.query_conditions(queries) if queries is not None else {n: "all" for n in gt}
-    # every line checked first; a query without a line is a failure, not an error
-    datasets.validate_submission(submission, list(condition), allow_missing=list(condition))
-    if report is None and submission.with_name(submission.stem + "_report.json").is_file():
-        report = submission.with_name(submission.stem + "_report.json")
-    if isinstance(report, (str, Path)):
-        report = json.loads(Path(report).read_text(encoding="utf-8"))
-    details = {Path(n).name: r for n, r in (report or {}).get("queries", {}).items()}
-    reported_failed = {Path(n).name for n in (report or {}).get("failed", [])}
-    evals = localization.evaluate(submission, gt, condition, thresholds, scale)
-    submitted = {Path(n).name for n in read_pose_file(submission)}
-    overall = evals.get("all") or next(iter(evals.values()), None)
-    rows: dict[str, dict] = {}
-    for name in condition:
-        base = Path(name).name
-        if overall is None or base not in gt:
-            continue
-        dt, dR = overall["errors"][base]
-        d = details.get(base, {})
-        failed = base not in submitted or base in reported_failed
-        rows[name] = {"condition": condition[name], "localized": not failed, "submitted": base in submitted,
-                      "dt": dt, "dR": dR, "dt_scene": dt / size if size else None,
-                      "num_inliers": d.get("num_inliers"), "num_correspondences": d.get("num_correspondences"),
-                      "inlier_ratio": d.get("inlier_ratio"), "reason": d.get("reason"),
-                      "filled_from": d.get("filled_from")}
-    failed = [n for n, r in rows.items() if not r["localized"]]
-    ok = [r for r in rows.values() if r["localized"]]
-    out = {"submission": str(submission), "units": units, "scene_size": size, "scale": scale,
-           "thresholds": [tuple(t) for t in thresholds],
-           "thresholds_used": [tuple(t) for t in scaled_thresholds(thresholds, scale)],
-           "num_queries": len(rows), "num_localized": len(ok), "num_failed": len(failed), "failed": failed,
-           "median_t_localized": float(np.median([r["dt"] for r in ok])) if ok else float("nan"),
-           "median_R_localized": float(np.median([r["dR"] for r in ok])) if ok else float("nan"),
-           "evaluation": evals, "queries": rows}
-    if overall is not None:
-        out.update(recall=overall["recall"], median_t=overall["median_t"], median_R=overall["median_R"])
-    return out
-
-
-def submission_labels(submissions: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[str]:
-    """One row label per submission: ``labels``, else the file stems, made unique by their folders
-    (``a/sub.txt``, ``b/sub.txt`` -> ``a/sub``, ``b/sub``); a label given twice is an error."""
-    if labels is None:
-        paths = [Path(s) for s in submissions]
-        labels = [p.stem for p in paths]
-        depth = 1
-        while len(set(labels)) < len(labels) and depth < 64:
-            labels = ["/".join(p.with_suffix("").parts[-1 - depth:]) for p in paths]
-            depth += 1
-    labels = list(labels)
-    if len(labels) != len(submissions):
-        raise LocalizationError(f"{len(labels)} labels for {len(submissions)} submissions")
-    twice = sorted({lbl for lbl in labels if labels.count(lbl) > 1})
-    if twice:
-        raise LocalizationError(f"one submission per label: {', '.join(twice)} given twice")
-    return labels
-
-
-def score_table(scores: Mapping[str, dict]) -> str:
-    """Markdown table of :func:`score_submission` results, one row per method: queries, localized /
-    failed, recall in % at each threshold (the thresholds used: scaled for arbitrary units), median
-    errors over all queries (failures infinite)."""
-    first = next(iter(scores.values()))
-    unit = "m" if first["units"] == "metric" else "u"
-    heads = [f"{m:.3g} {unit}, {d:g} deg" for m, d in first["thresholds_used"]]
-    lines = ["| method | queries | localized / failed | " + " | ".join(heads)
-             + f" | median t ({unit}) | median R (deg) |", "|---" * (5 + len(heads)) + "|"]
-    for method, r in scores.items():
-        vals = " | ".join(f"{100 * v:.1f}" for v in r.get("recall", []))
-        lines.append(f"| {method} | {r['num_queries']} | {r['num_localized']} / {r['num_failed']} | {vals} | "
-                     f"{r.get('median_t', float('nan')):.3f} | {r.get('median_R', float('nan')):.2f} |")
-    return "\n".join(lines)
-
-
 def score(submission: str | Path, dataset: str | Path | None = None, ground_truth: str | Path | None = None,
           queries: str | Path | Sequence[str | Path] | None = None, units: str = "auto",
           thresholds: str | Sequence[tuple[float, float]] = "aachen", size: float | None = None,

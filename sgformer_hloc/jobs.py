@@ -25,7 +25,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -51,12 +51,16 @@ CLI_ERRORS: tuple[type[BaseException], ...] = EVALUATION_ERRORS + (
     FileNotFoundError)
 
 
-def job_parser(job: str, doc: str, epilog: str, prog: str | None = None) -> argparse.ArgumentParser:
+def job_parser(job: str, doc: str, epilog: str, prog: str | None = None,
+               paths: Mapping[str, str] | None = None) -> argparse.ArgumentParser:
     """The parser of a job: ``prog`` (default ``python -m pipelines.<job>``), the first paragraph
-    of ``doc`` (the job module's docstring) as description, ``epilog`` as written."""
-    return argparse.ArgumentParser(prog=prog or f"python -m pipelines.{job}",
-                                   description=doc.split("\n\n")[0],
-                                   formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog)
+    of ``doc`` (the job module's docstring) as description, ``epilog`` as written; ``paths``: the
+    job's required path options first, ``{flag: help}`` (its input and output folders)."""
+    parser = argparse.ArgumentParser(prog=prog or f"python -m pipelines.{job}", description=doc.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog)
+    for flag, text in (paths or {}).items():
+        parser.add_argument(flag, type=Path, required=True, help=text)
+    return parser
 
 
 def configure_logging(args: argparse.Namespace) -> None:
@@ -223,8 +227,8 @@ THRESHOLDS_HELP = "'M,DEG M,DEG ...' (M finite > 0, DEG in (0, 180])"
 
 
 def thresholds_arg(text: str) -> str:
-    """An argparse type: ``text`` when :func:`sgformer_hloc.localization.parse_thresholds` takes it."""
-    from .localization import parse_thresholds
+    """An argparse type: ``text`` when :func:`sgformer_hloc.submissions.parse_thresholds` takes it."""
+    from .submissions import parse_thresholds
 
     try:
         parse_thresholds(text)

@@ -25,10 +25,10 @@ Steps of :func:`localize` (``notes/hloc-interop.md`` sections 3.4-3.7 and 6):
    pose with most inliers wins (hloc). A query is **localized** only when its pose passes the
    inlier rule (:func:`pose_support`: ``min_inliers``, ``min_inlier_ratio``).
 5. **Outputs**: the submission ``<name>.txt`` (``name qw qx qy qz tx ty tz``, world-to-camera,
-   file name only; :func:`~sgformer_hloc.datasets.validate_submission`), ``<name>_report.json``
+   file name only; :func:`~sgformer_hloc.submissions.validate_submission`), ``<name>_report.json``
    (settings, the matching plan, counts, the failed queries, per-query details) and, with
-   ground-truth poses, recall at ``thresholds`` (:func:`parse_thresholds`) and median errors per
-   condition (:func:`evaluate`; the scorer of :func:`sgformer_hloc.aachen.score` builds on it).
+   ground-truth poses, the submission scored by :mod:`sgformer_hloc.submissions` (recall at
+   ``thresholds``, median errors per condition, localized / failed; the scorer's recall table).
 
 Failed queries (too few correspondences, no RANSAC model, or a pose the rule refuses) are counted
 and listed in the log and the report, and left out of the submission unless ``fill_failed``,
@@ -55,18 +55,15 @@ import pycolmap
 
 from . import __version__, colmap, dense, retrieval
 from . import io as hio
-from . import metrics as M
-from .datasets import read_ground_truth, validate_submission
 from .errors import LocalizationError
 from .matching import MatchingSetup, matches_fingerprint, matching_setup, run_dense
 from .progress import progress
+# the submission's reading, validation, scoring and recall table live in .submissions; the names
+# stay importable from here, where the localize flow documents them
+from .submissions import (THRESHOLD_SETS, evaluate, parse_thresholds, query_conditions,  # noqa: F401
+                          read_ground_truth, recall_table, score_submission, validate_submission)
 
 logger = logging.getLogger(__name__)
-
-THRESHOLD_SETS = {
-    "aachen": ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0)),
-    "paper": ((0.25, 2.0), (0.5, 5.0), (1.0, 10.0)),
-}
 
 #: The inlier rule (:func:`pose_support`; docs/localization_posed.md gives the measurements):
 #: at least this many PnP inliers (RANSAC returns a pose for any 4 correspondences). Wrong poses
@@ -501,76 +498,6 @@ def fill_failed_poses(results: dict[str, dict], rec: pycolmap.Reconstruction) ->
 
 
 # =============================================================================================
-# Submission and evaluation
-# =============================================================================================
-def parse_thresholds(text: str | Sequence[tuple[float, float]]) -> tuple[tuple[float, float], ...]:
-    """``aachen`` | ``paper`` | ``"0.25,2 0.5,5 5,10"`` -> ((m, deg), ...)."""
-    if not isinstance(text, str):
-        out = tuple((float(a), float(b)) for a, b in text)
-    elif text in THRESHOLD_SETS:
-        return THRESHOLD_SETS[text]
-    else:
-        try:
-            out = tuple(tuple(float(v) for v in item.split(",")) for item in text.replace(";", " ").split())
-        except ValueError:
-            out = ()
-        if not out or any(len(t) != 2 for t in out):
-            raise LocalizationError(f"--thresholds takes 'aachen', 'paper' or 'M,DEG M,DEG ...', not {text!r}")
-    bad = [t for t in out if not (0 < t[0] < np.inf and 0 < t[1] <= 180)]
-    if bad:
-        raise LocalizationError(f"--thresholds {text!r}: each needs a finite distance > 0 and an angle in "
-                                f"(0, 180] degrees, not {', '.join(f'{m:g},{d:g}' for m, d in bad)}")
-    return out  # type: ignore[return-value]
-
-
-def query_conditions(queries: Queries | Mapping[str, str] | Sequence[str]) -> dict[str, str]:
-    """{name: condition} of :class:`Queries`, of a mapping, or of names (condition ``all``)."""
-    if isinstance(queries, Queries):
-        return {n: queries.condition[n] for n in queries.names}
-    return dict(queries) if isinstance(queries, Mapping) else {n: "all" for n in queries}
-
-
-def evaluate(submission: Path, ground_truth: Path | Mapping[str, np.ndarray],
-             queries: Queries | Mapping[str, str] | Sequence[str],
-             thresholds: Sequence[tuple[float, float]], scale: float = 1.0) -> dict:
-    """Recall and median errors of a submission file against ground-truth poses, per condition and
-    overall; queries missing from the submission count as failures. ``queries``: a
-    :class:`Queries`, ``{name: condition}`` or names (one condition, ``all``). ``scale``
-    multiplies the position thresholds (arbitrary units, :func:`sgformer_hloc.aachen.score`)."""
-    estimates = M.read_pose_file(submission)
-    gt = read_ground_truth(ground_truth) if isinstance(ground_truth, (str, Path)) else dict(ground_truth)
-    gt_base = {Path(n).name: T for n, T in gt.items()}
-    condition = query_conditions(queries)
-    without = [n for n in condition if Path(n).name not in gt_base]
-    if without:
-        logger.warning("%d queries have no ground-truth pose, not evaluated: %s", len(without), without[:5])
-    used = tuple((float(m) * scale, float(d)) for m, d in thresholds)
-    out: dict[str, dict] = {}
-    conditions = list(dict.fromkeys(condition.values()))
-    for cond in conditions + (["all"] if len(conditions) > 1 else []):
-        names = [n for n, c in condition.items() if (cond == "all" or c == cond) and Path(n).name in gt_base]
-        if not names:
-            continue
-        r = M.localization_recall(estimates, {Path(n).name: gt_base[Path(n).name] for n in names}, used)
-        r["errors"] = {k: [float(v) for v in e] for k, e in r["errors"].items()}
-        out[cond] = r
-    return out
-
-
-def recall_table(evals: Mapping[str, Mapping[str, dict]], thresholds: Sequence[tuple[float, float]]) -> str:
-    """Markdown table: one row per (method, condition), recall in % at each threshold + medians."""
-    heads = [f"{m:g} m, {d:g} deg" for m, d in thresholds]
-    lines = ["| method | condition | queries | " + " | ".join(heads) + " | median t (m) | median R (deg) |",
-             "|---" * (5 + len(heads)) + "|"]
-    for method, per in evals.items():
-        for cond, r in per.items():
-            vals = " | ".join(f"{100 * v:.1f}" for v in r["recall"])
-            lines.append(f"| {method} | {cond} | {r['num_queries']} | {vals} | {r['median_t']:.3f} | "
-                         f"{r['median_R']:.2f} |")
-    return "\n".join(lines)
-
-
-# =============================================================================================
 # Settings, plan and time estimate
 # =============================================================================================
 def retrieval_tag(query_pairs: str | Path | None, num_loc: int | None, method: str, k: int) -> str:
@@ -754,9 +681,11 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
     num_lines = validate_submission(submission, q.names, allow_missing=unfilled)
     logger.info("Wrote %s (%d lines, validated%s).", submission, num_lines,
                 f"; {len(unfilled)} failed queries left out, --fill-failed writes them" if unfilled else "")
-    evals = {}
-    if ground_truth is not None:
-        evals = evaluate(submission, ground_truth, q, thresholds)
+    evals, scored = {}, None
+    if ground_truth is not None:  # scored as the scorer does; the failed queries are this run's
+        scored = score_submission(submission, ground_truth, q, thresholds,
+                                  report={"queries": results, "failed": failed})
+        evals = scored["evaluation"]
         for cond, r in evals.items():
             logger.info("Recall %s: %s, median %.3f m / %.2f deg", cond,
                         ", ".join(f"{100 * v:.1f}% @ ({m:g} m, {d:g} deg)"
@@ -785,5 +714,5 @@ def localize(reference: str | Path, image_dir: str | Path, queries: str | Path |
     report_path = outputs / f"{results_name}_report.json"
     hio.write_json_atomic(report_path, hio.jsonable(report))
     report["report_path"] = report_path
-    report["table"] = recall_table({setup.label: evals}, thresholds) if evals else ""
+    report["table"] = recall_table({setup.label: scored}) if evals else ""
     return report
