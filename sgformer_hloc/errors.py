@@ -5,6 +5,8 @@ line can catch (:data:`sgformer_hloc.jobs.CLI_ERRORS` turns them into one line o
   the message names what is missing;
 - :class:`LocalizationError`, a :class:`DatasetError`: bad localization inputs (query lists,
   pairs, models, the matcher set-up);
+- :class:`ReconstructionError`, a :class:`LocalizationError`: bad SfM inputs, or no model (the
+  reconstruct job, :mod:`sgformer_hloc.sfm`);
 - :class:`SubmissionError`: a submission file that breaks the format rules.
 
 The modules below the jobs keep their own errors (:class:`sgformer_hloc.images.ImageError`,
@@ -20,6 +22,10 @@ class DatasetError(ValueError):
 
 class LocalizationError(DatasetError):
     """Bad localization inputs (query lists, pairs, models); the message names the files."""
+
+
+class ReconstructionError(LocalizationError):
+    """Bad SfM inputs, or no model could be reconstructed (:mod:`sgformer_hloc.sfm`)."""
 
 
 class SubmissionError(ValueError):

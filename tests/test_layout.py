@@ -165,10 +165,46 @@ def test_the_cycle_check_sees_function_level_imports(tmp_path):
     assert import_cycles(import_graph(pkg)) == [["pkg.a", "pkg.b"], ["pkg.d", "pkg.sub", "pkg.sub.c"]]
 
 
+def _oversized(root: Path, most: int) -> dict[str, int]:
+    return {str(p.relative_to(root)): n for p in sorted(root.rglob("*.py"))
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > most}
+
+
 def test_no_library_file_is_oversized():
-    long = {str(p.relative_to(LIBRARY)): n for p in sorted(LIBRARY.rglob("*.py"))
-            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES}
+    long = _oversized(LIBRARY, MAX_LINES)
     assert not long, f"split these by concern (over {MAX_LINES} lines): {long}"
+
+
+#: a job is its options and the order of its steps; the steps live in the library
+MAX_JOB_LINES = 400
+
+
+def test_no_job_file_is_oversized():
+    long = _oversized(PIPELINES, MAX_JOB_LINES)
+    assert not long, f"move the library parts of these jobs to sgformer_hloc/ (over {MAX_JOB_LINES} lines): {long}"
+
+
+def test_the_size_checks_count_lines(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n" * 5)
+    (tmp_path / "sub" / "b.py").write_text("x = 1\n" * 3)
+    assert _oversized(tmp_path, 4) == {"a.py": 5} and _oversized(tmp_path, 2) == {"a.py": 5, "sub/b.py": 3}
+
+
+def test_the_sfm_package_and_the_submissions_module_are_the_homes():
+    """SfM lives in the library's ``sfm/`` package (the reconstruct job imports it, not the other
+    way round), and one module reads, validates and scores localization submissions: the others
+    that judge submissions import it rather than keep their own copy."""
+    graph = import_graph(LIBRARY)
+    assert {"sgformer_hloc.sfm.mapping", "sgformer_hloc.sfm.calibration", "sgformer_hloc.sfm.reference",
+            "sgformer_hloc.sfm.checks", "sgformer_hloc.sfm.summary", "sgformer_hloc.sfm.options"} <= set(graph)
+    for user in ("sgformer_hloc.localization", "sgformer_hloc.aachen"):
+        assert "sgformer_hloc.submissions" in graph[user], user
+    assert not graph["sgformer_hloc.submissions"] & {"sgformer_hloc.localization", "sgformer_hloc.aachen",
+                                                      "sgformer_hloc.datasets"}
+    tree = ast.parse((LIBRARY / "datasets.py").read_text(encoding="utf-8"))
+    defined = {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}
+    assert not defined & {"validate_submission", "read_ground_truth"}, "submissions are judged in submissions.py"
 
 
 def test_dense_main_reads_as_the_steps_of_a_run():
