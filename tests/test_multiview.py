@@ -74,7 +74,10 @@ def test_multiview_entry_trains_through_sparse_supervision(scene, tmp_path):
     MV.label([(scene["sfm"], scene["images"])], tmp_path / "labels", min_common=50, validation=[])
     (subset,) = build_subsets({"type": "multiview", "labels": str(tmp_path / "labels"), "img_resize": 160})
     assert subset.dataset_name == "multiview" and len(subset) >= 3
-    batch = collate_pairs([subset.get(0, seed=0)])
+    # pair ids hash the photos' absolute paths, so the order differs between checkouts: take the pair
+    # with the most labels, not index 0
+    best = max(range(len(subset)), key=lambda i: subset.pairs[i][1]["matches"])
+    batch = collate_pairs([subset.get(best, seed=0)])
     assert batch["image0"].shape[-2:] == (160, 160)
     compute_supervision_coarse(batch, {"coarse_scale": 8, "fine_scale": 2, "fine_window": 5})
     assert len(batch["spv_b_ids"]) > 20 and torch.isfinite(batch["conf_matrix_gt"]).all()
