@@ -26,7 +26,6 @@ import logging
 import math
 import os
 import random
-import shutil
 import signal
 import time
 import warnings
@@ -41,7 +40,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from .. import distributed
-from . import supervision
+from . import campaign, supervision
 from .config import load_config
 from .stem_cache import TrainStemCache
 from .data import BalancedSampler, HomographyPairs, build_train_set, collate_pairs
@@ -180,10 +179,6 @@ def _save_checkpoint(path: Path, model: nn.Module, **extra: Any) -> Path:
     from ..model import save_checkpoint
 
     return save_checkpoint(path, model, **extra)
-
-
-def _load_payload(path: Path) -> dict[str, Any]:
-    return torch.load(path, map_location="cpu", weights_only=True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,14 +323,14 @@ class Trainer:
         if not resume:
             return
         path = self.out / "last.pt" if resume == "auto" else Path(resume)
-        campaign = self.cfg["train"]["campaign"]
-        if resume == "auto" and not path.is_file() and campaign and Path(campaign).is_file():
-            path = Path(campaign)  # a new machine: the campaign goes on from its kept stage
+        kept = self.cfg["train"]["campaign"]
+        if resume == "auto" and not path.is_file() and kept and Path(kept).is_file():
+            path = Path(kept)  # a new machine: the campaign goes on from its kept stage
         if not path.is_file():
             if resume != "auto":
                 raise FileNotFoundError(f"Cannot resume: {path} not found")
             return
-        payload = _load_payload(path)
+        payload = campaign.load_stage(path, self.net)
         if "train_state" not in payload:
             raise ValueError(f"{path} has no training state (a model-only checkpoint?)")
         self.net.load_state_dict(payload["model"])
@@ -602,11 +597,8 @@ class Trainer:
         last = self.save()
         final = None
         if t["campaign"] and d.is_main and last is not None:  # the stage kept for any later machine
-            keep = Path(t["campaign"])
-            keep.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(last, keep.with_name(keep.name + ".tmp"))
-            keep.with_name(keep.name + ".tmp").replace(keep)
-            logger.info("Campaign checkpoint kept: %s (step %d)", keep, self.step)
+            keep = campaign.keep_stage(last, Path(t["campaign"]))
+            logger.info("Campaign checkpoint kept: %s (step %d, %.1f MB)", keep, self.step, keep.stat().st_size / 1e6)
         if reason in ("finished", "time limit", "stage end") and d.is_main:  # planned ends
             if self.val_samples and self.step % every["val_every"]:
                 self._run_val()

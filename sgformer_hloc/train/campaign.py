@@ -1,0 +1,79 @@
+"""The copy of a stage's ``last.pt`` kept in the repository (``train.campaign``), made small.
+
+A kept stage only has to let the next stage resume on another machine, so it leaves out what that
+machine rebuilds bit for bit, and stores the optimizer moments at half width:
+
+- the frozen stem's weights (``stem.*``): the next run builds the stem from the same published
+  weights; a SHA-256 of them is kept and checked, so a kept stage never resumes over another stem;
+- AdamW's ``exp_avg`` / ``exp_avg_sq`` in bfloat16 (float32's range, so small second moments do not
+  underflow as they would in float16; 8 bits of mantissa). ``Optimizer.load_state_dict`` casts them
+  back to the parameters' float32. Resuming from the kept file therefore continues the run with
+  moments rounded to a relative 2**-9, which shifts the next step's update by at most that fraction
+  (tests/test_stem.py bounds the parameter difference after resuming); the model's own weights stay
+  float32 and exact.
+
+For ``tiny_disk`` this takes the kept file from 36.5 MB (the full ``last.pt``) to about 21 MB.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from .. import io as hio
+
+logger = logging.getLogger(__name__)
+
+FROZEN_PREFIX = "stem."
+MOMENTS = ("exp_avg", "exp_avg_sq")
+
+
+def state_digest(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the names and bytes of a state dict's tensors (in name order)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        h.update(name.encode())
+        flat = state[name].detach().cpu().contiguous().reshape(-1)
+        h.update(flat.view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _frozen(model_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in model_state.items() if k.startswith(FROZEN_PREFIX)}
+
+
+def keep_stage(last: Path, keep: Path) -> Path:
+    """Write the compact copy of the checkpoint ``last`` to ``keep`` (atomic)."""
+    payload = torch.load(last, map_location="cpu", weights_only=True)
+    frozen = _frozen(payload["model"])
+    payload["model"] = {k: v for k, v in payload["model"].items() if k not in frozen}
+    for state in payload["train_state"]["optimizer"]["state"].values():
+        for k in MOMENTS:
+            if k in state and state[k].is_floating_point():
+                state[k] = state[k].to(torch.bfloat16)
+    payload["campaign"] = {"frozen_prefix": FROZEN_PREFIX, "frozen_sha256": state_digest(frozen) if frozen else None,
+                           "moments": "bfloat16"}
+    keep.parent.mkdir(parents=True, exist_ok=True)
+    with hio.atomic_path(keep) as tmp:
+        torch.save(payload, tmp)
+    return keep
+
+
+def load_stage(path: Path, net: nn.Module) -> dict[str, Any]:
+    """Read a checkpoint to resume from: a full ``last.pt`` as it is, a kept stage with the frozen
+    weights it left out filled in from ``net`` (which must hold the same ones)."""
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    info = payload.get("campaign")
+    if not info or not info.get("frozen_sha256"):
+        return payload
+    frozen = _frozen(net.state_dict())
+    if state_digest(frozen) != info["frozen_sha256"]:
+        raise ValueError(f"{path} was kept over other frozen stem weights than the model's "
+                         f"({info['frozen_prefix']}*): resume it with the stem it was trained on")
+    payload["model"] = {**payload["model"], **frozen}
+    return payload
