@@ -176,3 +176,6 @@ def test_stage_resumes_from_the_kept_checkpoint(tmp_path):
     for k, v in init.state_dict().items():
         if k.startswith("stem."):
             assert torch.equal(v, b[k]), k
+    # the kept stage also loads as a model: the stem comes back from DISK's published weights
+    as_model = build_model(weights=keep).state_dict()
+    assert all(torch.equal(v, as_model[k]) for k, v in init.state_dict().items() if k.startswith("stem."))

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..images import as_image_array, image_to_tensor, resize_to, resized_size, size_problem, to_gray
+from . import stem as stem_module
 from .sgformer import ARCH_KEYS, PRESETS, RUNTIME_KEYS, SGFormer, default_conf, make_conf
 
 logger = logging.getLogger(__name__)
@@ -117,8 +118,12 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
         if model.stem is not None:  # a pretrained stem even when SGFormer's parts are random
             model.stem.load_pretrained()
         return model.eval()
-    state, conf, _ = load_checkpoint(weights)
+    state, conf, payload = load_checkpoint(weights)
     path = resolve_weights(weights)
+    try:  # a campaign's kept stage leaves the frozen stem out (train/campaign.py)
+        state = stem_module.restore_frozen(state, payload.get("campaign"))
+    except ValueError as err:
+        raise CheckpointError(f"{path}: {err}") from None
     if preset is not None and preset != conf.get("preset"):
         raise CheckpointError(f"{path} holds a '{conf.get('preset')}' model, not '{preset}'")
     clash = {k: (conf.get(k), v) for k, v in overrides.items() if k in ARCH_KEYS and conf.get(k) != v}

@@ -90,6 +90,32 @@ class DiskStem(nn.Module):
         return F.normalize(desc, dim=1)
 
 
+def state_digest(state: dict[str, Tensor]) -> str:
+    """SHA-256 over the names and bytes of a state dict's tensors (in name order)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        h.update(name.encode())
+        h.update(state[name].detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def restore_frozen(state: dict[str, Tensor], info: dict | None,
+                   frozen: dict[str, Tensor] | None = None) -> dict[str, Tensor]:
+    """The full state of a checkpoint kept without its frozen stem (``train/campaign.py``;
+    ``info`` is its ``"campaign"`` entry): the stem's weights come from ``frozen`` (a model's own
+    ``stem.*`` tensors) or else DISK's published file, and must be the ones it was kept over."""
+    if not info or not info.get("frozen_sha256"):
+        return state
+    if frozen is None:
+        disk = DiskStem()
+        disk.load_pretrained()
+        frozen = {f"stem.{k}": v for k, v in disk.state_dict().items()}
+    if state_digest(frozen) != info["frozen_sha256"]:
+        raise ValueError("the checkpoint was kept over other frozen stem weights (stem.*) than these: "
+                         "load it with the stem it was trained on")
+    return {**state, **frozen}
+
+
 def pooled(stem: Tensor, scale: int = 8) -> Tensor:
     """Unit 1/``scale`` descriptors: the L2-normalised mean of each cell's unit descriptors."""
     return F.normalize(F.avg_pool2d(stem, scale), dim=1)
@@ -167,6 +193,7 @@ class StemCache:
     def __init__(self, max_bytes: int = 2 << 30):
         self.max_bytes = int(max_bytes)
         self._maps: OrderedDict[Hashable, Tensor] = OrderedDict()
+        self._bytes = 0
         self.hits = self.misses = 0
 
     def get(self, key: Hashable, compute) -> Tensor:
@@ -177,9 +204,12 @@ class StemCache:
         self.misses += 1
         value = compute()
         self._maps[key] = value
-        while len(self._maps) > 1 and sum(v.numel() * v.element_size() for v in self._maps.values()) > self.max_bytes:
-            self._maps.popitem(last=False)
+        self._bytes += value.numel() * value.element_size()
+        while len(self._maps) > 1 and self._bytes > self.max_bytes:
+            _, old = self._maps.popitem(last=False)
+            self._bytes -= old.numel() * old.element_size()
         return value
 
     def clear(self) -> None:
         self._maps.clear()
+        self._bytes = 0

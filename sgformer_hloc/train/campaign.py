@@ -17,7 +17,6 @@ For ``tiny_disk`` this takes the kept file from 36.5 MB (the full ``last.pt``) t
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from pathlib import Path
 from typing import Any
@@ -26,21 +25,12 @@ import torch
 from torch import nn
 
 from .. import io as hio
+from ..model.stem import restore_frozen, state_digest
 
 logger = logging.getLogger(__name__)
 
 FROZEN_PREFIX = "stem."
 MOMENTS = ("exp_avg", "exp_avg_sq")
-
-
-def state_digest(state: dict[str, torch.Tensor]) -> str:
-    """SHA-256 over the names and bytes of a state dict's tensors (in name order)."""
-    h = hashlib.sha256()
-    for name in sorted(state):
-        h.update(name.encode())
-        flat = state[name].detach().cpu().contiguous().reshape(-1)
-        h.update(flat.view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
 
 
 def _frozen(model_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -68,12 +58,8 @@ def load_stage(path: Path, net: nn.Module) -> dict[str, Any]:
     """Read a checkpoint to resume from: a full ``last.pt`` as it is, a kept stage with the frozen
     weights it left out filled in from ``net`` (which must hold the same ones)."""
     payload = torch.load(path, map_location="cpu", weights_only=True)
-    info = payload.get("campaign")
-    if not info or not info.get("frozen_sha256"):
-        return payload
-    frozen = _frozen(net.state_dict())
-    if state_digest(frozen) != info["frozen_sha256"]:
-        raise ValueError(f"{path} was kept over other frozen stem weights than the model's "
-                         f"({info['frozen_prefix']}*): resume it with the stem it was trained on")
-    payload["model"] = {**payload["model"], **frozen}
+    try:
+        payload["model"] = restore_frozen(payload["model"], payload.get("campaign"), _frozen(net.state_dict()))
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
     return payload
