@@ -67,8 +67,8 @@ class Method:
     @property
     def short_label(self) -> str:
         """For figure titles: the weights file's name instead of its path."""
-        name, preset, weights = matchers.parse_spec(self.spec)
-        return f"{name}{'@' + preset if preset else ''}:{Path(weights).name}" if weights else self.spec
+        head, _, weights = self.spec.partition(":")
+        return f"{head}:{Path(weights).name}" if weights else self.spec
 
     @property
     def dfactor(self) -> int:
@@ -92,6 +92,7 @@ def parse_methods(text: str | Sequence[str]) -> list[Method]:
             continue
         seen.add(spec)
         name, preset, weights = matchers.parse_spec(spec)
+        matchers.spec_overrides(spec)
         if name not in matchers.NAMES:
             raise matchers.MatcherError(f"Unknown matcher {spec!r}: expected {matchers.SPEC_HELP}")
         if name == "sgformer" and preset is not None and preset not in matchers.SGFORMER_PRESETS:
@@ -138,7 +139,7 @@ def load_matcher(method: Method, resize_max: int | None = None, match_threshold:
     thr = match_threshold if method.name in ("sgformer", "loftr") else None
     spec = method.spec
     if method.weights and method.name in ("sgformer", "loftr"):
-        spec = f"{method.name}{'@' + method.preset if method.preset else ''}:{method.weights}"
+        spec = f"{method.spec.partition(':')[0]}:{method.weights}"  # flags kept, weights resolved
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         return matchers.load(spec, resize_max=resize_max, match_threshold=thr, device=device)

@@ -52,7 +52,7 @@ DEMO_WEIGHTS = Path(__file__).resolve().parent / "weights" / "demo.pt"
 SGFORMER_PRESETS = ("tiny", "outdoor")
 BASELINES = baselines.NAMES  # disk_lg, aliked_lg, xfeat, xfeat_lg (optional wheels)
 NAMES = ("sgformer", "sift", "loftr") + BASELINES
-SPEC_HELP = "sgformer[:WEIGHTS], sgformer@PRESET, sift, loftr:WEIGHTS, " + ", ".join(BASELINES)
+SPEC_HELP = "sgformer[:WEIGHTS], sgformer@PRESET, sgformer+rot[:WEIGHTS], sift, loftr:WEIGHTS, " + ", ".join(BASELINES)
 
 
 class SIFTMatcher(Matcher):
@@ -115,6 +115,7 @@ class SGFormerMatcher(TorchMatcher):
         if weights is not None and not Path(weights).is_file():
             raise MatcherError(f"SGFormer checkpoint not found: {weights}")
         overrides = {} if match_threshold is None else {"match_threshold": float(match_threshold)}
+        overrides.update(spec_overrides(spec))
         if weights is None:
             import warnings
 
@@ -209,10 +210,20 @@ class LoFTRMatcher(TorchMatcher):
 
 
 def parse_spec(spec: str) -> tuple[str, str | None, str | None]:
-    """``"NAME[@PRESET][:WEIGHTS]"`` -> (name, preset, weights)."""
+    """``"NAME[+FLAG][@PRESET][:WEIGHTS]"`` -> (name, preset, weights); flags: :func:`spec_overrides`."""
     name, _, weights = spec.partition(":")
     name, _, preset = name.partition("@")
-    return name.strip().lower(), (preset.strip() or None), (weights.strip() or None)
+    return name.partition("+")[0].strip().lower(), (preset.strip() or None), (weights.strip() or None)
+
+
+def spec_overrides(spec: str) -> dict:
+    """The model options a spec's flags set: ``sgformer+rot`` = ``rotation_search`` 4 (image 1
+    also matched turned by 90, 180, 270 deg; the turn with the most matches is kept)."""
+    name, *flags = spec.partition(":")[0].partition("@")[0].split("+")
+    unknown = [f for f in flags if f.strip().lower() != "rot"]
+    if unknown or (flags and name.strip().lower() != "sgformer"):
+        raise MatcherError(f"{spec!r}: the only flag is +rot, for sgformer (e.g. sgformer+rot:WEIGHTS)")
+    return {"rotation_search": 4} if flags else {}
 
 
 def load(spec: str, resize_max: int | None = None, match_threshold: float | None = None,
@@ -220,7 +231,8 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
     r"""Build a matcher from a spec string.
 
     Args:
-        spec: ``sgformer``, ``sgformer:PATH``, ``sgformer@tiny``, ``sgformer@outdoor``, ``sift``,
+        spec: ``sgformer``, ``sgformer:PATH``, ``sgformer@tiny``, ``sgformer@outdoor``,
+            ``sgformer+rot[:PATH]`` (rotation search, :func:`spec_overrides`), ``sift``,
             ``loftr:PATH``, ``disk_lg``, ``aliked_lg``, ``xfeat``, ``xfeat_lg``.
         resize_max: longest image side given to the model (None = original size; never upscales).
         match_threshold: model-specific threshold (coarse confidence for sgformer / loftr, ratio for sift).
@@ -231,6 +243,7 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
         a :class:`Matcher`.
     """
     name, preset, weights = parse_spec(spec)
+    spec_overrides(spec)  # unknown flags, or flags on a matcher that has none: an error
     if name == "sift":
         if weights or preset:
             raise MatcherError(f"'sift' takes no weights or preset: {spec!r}")
@@ -253,5 +266,5 @@ def load(spec: str, resize_max: int | None = None, match_threshold: float | None
     raise MatcherError(f"Unknown matcher {spec!r}: expected {SPEC_HELP}")
 
 
-__all__ = ["Matcher", "MatcherError", "TorchMatcher", "BASELINES", "NAMES", "SIFTMatcher", "SGFormerMatcher", "LoFTRMatcher", "load", "parse_spec",
+__all__ = ["Matcher", "MatcherError", "TorchMatcher", "BASELINES", "NAMES", "SIFTMatcher", "SGFormerMatcher", "LoFTRMatcher", "load", "parse_spec", "spec_overrides",
            "file_sha256", "DEMO_WEIGHTS"]

@@ -83,7 +83,7 @@ def test_confs_and_third_party_files():
         assert (c["max_error"], c["cell_size"]) == (me, cs)
         assert c["preprocessing"] == {"grayscale": True, "resize_max": 1024, "dfactor": 16}
         assert c["model"] == {"name": "sgformer", "weights": "demo", "preset": None,
-                              "match_threshold": 0.2, "max_num_matches": None}
+                              "match_threshold": 0.2, "max_num_matches": None, "rotation_search": 1}
     c = confs["sgformer"]
     c["max_error"] = 99
     assert confs["sgformer"]["max_error"] == 1  # copies

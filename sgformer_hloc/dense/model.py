@@ -45,7 +45,8 @@ class DenseModel(torch.nn.Module):
     def __init__(self, conf: dict | None = None, amp: bool | None = None):
         super().__init__()
         self.conf = conf = {**MODEL_DEFAULTS, **(conf or {})}
-        overrides = {"match_threshold": conf["match_threshold"]}
+        overrides = {"match_threshold": conf["match_threshold"], "rotation_search": conf["rotation_search"]}
+        rotation_provenance(conf)
         if conf["weights"] is None:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
@@ -62,7 +63,7 @@ class DenseModel(torch.nn.Module):
         return {"name": self.conf["name"], "preset": self.net.conf.get("preset"),
                 "match_threshold": self.conf["match_threshold"],
                 "max_num_matches": self.conf["max_num_matches"],
-                "weights_sha256": self.weights_sha256}
+                "weights_sha256": self.weights_sha256, **rotation_provenance(self.conf)}
 
     def forward(self, data: dict) -> dict:
         image0, image1 = data["image0"], data["image1"]
@@ -85,6 +86,15 @@ class DenseModel(torch.nn.Module):
             kpts0, kpts1, scores = kpts0[idx], kpts1[idx], scores[idx]
         return {"keypoints0": kpts0, "keypoints1": kpts1, "scores": scores}
 
+
+
+def rotation_provenance(model_conf: dict) -> dict:
+    """``rotation_search`` as part of a run's identity when it is on (absent when off, so runs
+    written before the option existed still resume)."""
+    turns = int(model_conf.get("rotation_search", 1))
+    if turns not in (1, 4):
+        raise DenseMatchingError(f"rotation_search must be 1 (upright only) or 4 (all quarter turns), not {turns}")
+    return {} if turns == 1 else {"rotation_search": turns}
 
 
 def resolved_preset(model_conf: dict) -> str | None:

@@ -18,7 +18,7 @@ from ..images import check_resize_max
 from ..model import make_conf
 from .base import DenseMatchingError, Matcher, Pair
 from .images import check_images
-from .model import resolved_preset, weights_id
+from .model import resolved_preset, rotation_provenance, weights_id
 from .recovery import (check_provenance, check_writable, h5_names, journal_files, recover,
                        work_dir)
 
@@ -113,6 +113,7 @@ class RunSpec:
                                                         "max_num_matches")}
             model_prov["preset"] = resolved_preset(conf["model"])
             model_prov["weights_sha256"] = weights_sha
+            model_prov.update(rotation_provenance(conf["model"]))
             arch = make_conf(model_prov["preset"] or "outdoor")
             if arch.get("oversize") != "downscale":
                 max_cells = arch.get("max_coarse_tokens")

@@ -12,7 +12,7 @@ import torch
 
 from ..images import as_image_array, image_to_tensor, resize_to, resized_size, size_problem, to_gray
 from . import stem as stem_module
-from .sgformer import ARCH_KEYS, PRESETS, RUNTIME_KEYS, SGFormer, default_conf, make_conf
+from .sgformer import ARCH_KEYS, PRESETS, RUNTIME_KEYS, SGFormer, check_runtime, default_conf, make_conf
 
 logger = logging.getLogger(__name__)
 
@@ -111,6 +111,7 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
         weights: "demo" (shipped), a checkpoint path, or None for random initialisation (warns).
         overrides: conf keys, e.g. ``match_threshold=0.1`` or ablation keys ``tsa_attention="linear"``.
     """
+    check_runtime(overrides)
     if weights is None:
         warnings.warn("SGFormer built with random weights (weights=None): matches are meaningless "
                       "until it is trained.", stacklevel=2)

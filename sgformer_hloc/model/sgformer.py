@@ -23,6 +23,20 @@ from .stem import STEMS, DiskStem, StemCache, StemFusion, image_key, pooled, sam
 
 logger = logging.getLogger(__name__)
 
+
+def _unturn(points: Tensor, k: int, h: int, w: int) -> Tensor:
+    """Points (N, 2) of an (h, w) image turned by ``torch.rot90(.., k, (-2, -1))`` (k quarter
+    turns counter-clockwise; pixel centres at integers) -> the same points in the upright image."""
+    x, y = points.unbind(-1)
+    k %= 4
+    if k == 1:
+        x, y = (w - 1) - y, x
+    elif k == 2:
+        x, y = (w - 1) - x, (h - 1) - y
+    elif k == 3:
+        x, y = y, (h - 1) - x
+    return torch.stack([x, y], -1)
+
 default_conf: dict = {
     "preset": "outdoor",
     # backbone (MatchFormer-large widths and heads)
@@ -60,6 +74,10 @@ default_conf: dict = {
     "stem_coarse_temperature": 0.01,  # the stem-alone dual softmax at initialisation
     "stem_fine_temperature": 0.05,  # the stem-alone window softmax at initialisation
     "stem_cache_mb": 2048,  # inference: each image's stem map kept for its later pairs (0: off)
+    # inference, not in the paper: image 1 matched upright only (1) or also turned by 90, 180 and 270
+    # deg (4), keeping per pair the turn with the most matches (4x the cost; for aerial and other
+    # photos without an up direction, which no part of the network is trained to be invariant to)
+    "rotation_search": 1,
 }
 
 PRESETS: dict[str, dict] = {
@@ -79,12 +97,18 @@ PRESETS["tiny_disk"] = {**PRESETS["tiny"], "preset": "tiny_disk", "stem": "disk"
                         "fine_window": 9}
 
 # Keys of speed and memory alone: the current defaults apply, never a checkpoint's stored value.
-RUNTIME_KEYS = ("fast_inference", "compile", "coarse_block_rows", "stem_cache_mb")
+RUNTIME_KEYS = ("fast_inference", "compile", "coarse_block_rows", "stem_cache_mb", "rotation_search")
 
 # Keys that change the weights; everything else may differ between a checkpoint and its use.
 ARCH_KEYS = ("dims", "heads", "tsa_depths", "attn_layers", "tsa_attention", "tsa_rope", "struct_dim",
              "tsa_mlp_ratio", "mlp_ratio", "d_coarse", "d_fine", "fine_window", "coarse_scale",
              "fine_scale", "stem")
+
+
+def check_runtime(conf: dict) -> None:
+    """ValueError for a runtime option out of its range (checked before any weights are read)."""
+    if conf.get("rotation_search", 1) not in (1, 4):
+        raise ValueError(f"rotation_search is 1 (upright only) or 4 (all quarter turns), not {conf['rotation_search']!r}")
 
 
 def make_conf(preset: str = "outdoor", **overrides) -> dict:
@@ -110,6 +134,7 @@ class SGFormer(nn.Module):
         c = self.conf
         if c["coarse_scale"] != 8 or c["fine_scale"] != (1 if c["stem"] else 2):
             raise ValueError("the backbone produces coarse 1/8 and fine 1/2 features (a stem: fine 1/1)")
+        check_runtime(c)
         if c["stem"] is not None and c["stem"] not in STEMS:
             raise ValueError(f"Unknown stem {c['stem']!r}; choose one of {STEMS} or None")
         self.stem = DiskStem() if c["stem"] else None
@@ -187,7 +212,15 @@ class SGFormer(nn.Module):
     def forward(self, data: dict, return_heatmaps: bool = False) -> dict:
         """Match a batch of pairs. Returns (and writes into ``data``) keypoints0, keypoints1 (N, 2)
         in the input pixel frame, scores (N,), batch_ids (N,); with ``return_heatmaps`` also
-        heatmap0, heatmap1 (B, H, W): per pixel the max dual-softmax confidence over the other image."""
+        heatmap0, heatmap1 (B, H, W): per pixel the max dual-softmax confidence over the other image.
+        With ``rotation_search`` 4 (inference, no heatmaps) also rotation1 (B,): the quarter turns
+        counter-clockwise of image 1 whose matches are returned."""
+        turns = int(self.conf["rotation_search"])
+        if turns > 1 and not self.training and not return_heatmaps:
+            return self._match_turned(data, turns)
+        return self._match(data, return_heatmaps)
+
+    def _match(self, data: dict, return_heatmaps: bool = False) -> dict:
         img0, img1 = self._gray(data["image0"]), self._gray(data["image1"])
         b = img0.shape[0]
         (h0, w0), (h1, w1) = img0.shape[-2:], img1.shape[-2:]
@@ -296,6 +329,31 @@ class SGFormer(nn.Module):
             out[key] = up[:, 0, :h, :w].detach()
         return out
 
+    def _match_turned(self, data: dict, turns: int) -> dict:
+        """Image 1 matched turned by k quarter turns (torch.rot90), k < turns; per pair the turn
+        with the most matches, its keypoints1 turned back to image 1's frame."""
+        h1, w1 = data["image1"].shape[-2:]
+        b = data["image0"].shape[0]
+        outs = []
+        for k in range(turns):
+            turned = {key: v for key, v in data.items() if key in ("image0", "image1", "mask0", "mask1")}
+            for key in ("image1", "mask1"):
+                if turned.get(key) is not None:
+                    turned[key] = torch.rot90(turned[key], k, (-2, -1))
+            out = self._match(turned)
+            out["keypoints1"] = _unturn(out["keypoints1"], k, h1, w1)
+            outs.append(out)
+        counts = torch.stack([torch.bincount(o["batch_ids"], minlength=b) for o in outs])  # (turns, B)
+        best = counts.argmax(0)
+        picked = [best[o["batch_ids"]] == k for k, o in enumerate(outs)]
+        out = {key: torch.cat([o[key][m] for o, m in zip(outs, picked)])
+               for key in ("keypoints0", "keypoints1", "scores", "batch_ids")}
+        order = torch.argsort(out["batch_ids"], stable=True)
+        out = {key: v[order] for key, v in out.items()}
+        out["rotation1"] = best
+        data.update(out)
+        return out
+
     def _forward_downscaled(self, data: dict, factor: float, return_heatmaps: bool) -> dict:
         small = {}
         for i in "01":
@@ -306,7 +364,7 @@ class SGFormer(nn.Module):
             if data.get(f"mask{i}") is not None:
                 small[f"mask{i}"] = F.interpolate(data[f"mask{i}"][:, None].float(), size=size)[:, 0] > 0.5
         logger.warning("Downscaling the inputs by %.3f to stay within max_coarse_tokens.", factor)
-        out = self.forward(small, return_heatmaps)
+        out = self._match(small, return_heatmaps)
         for i in "01":
             s = torch.tensor(data[f"image{i}"].shape[-2:][::-1], dtype=torch.float32) / torch.tensor(
                 small[f"image{i}"].shape[-2:][::-1], dtype=torch.float32)
