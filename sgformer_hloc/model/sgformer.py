@@ -24,6 +24,18 @@ from .stem import STEMS, DiskStem, StemCache, StemFusion, image_key, pooled, sam
 logger = logging.getLogger(__name__)
 
 
+ROTATION_SEARCH_SCALE = 0.5  # rotation search: the turns are compared at half the side
+
+
+def _turned(data: dict, k: int) -> dict:
+    """The images and masks of ``data`` with image 1 (and mask 1) turned by k quarter turns."""
+    out = {key: v for key, v in data.items() if key in ("image0", "image1", "mask0", "mask1")}
+    for key in ("image1", "mask1"):
+        if out.get(key) is not None and k:
+            out[key] = torch.rot90(out[key], k, (-2, -1))
+    return out
+
+
 def _unturn(points: Tensor, k: int, h: int, w: int) -> Tensor:
     """Points (N, 2) of an (h, w) image turned by ``torch.rot90(.., k, (-2, -1))`` (k quarter
     turns counter-clockwise; pixel centres at integers) -> the same points in the upright image."""
@@ -330,31 +342,30 @@ class SGFormer(nn.Module):
         return out
 
     def _match_turned(self, data: dict, turns: int) -> dict:
-        """Image 1 matched turned by k quarter turns (torch.rot90), k < turns; per pair the turn
-        with the most matches, its keypoints1 turned back to image 1's frame."""
+        """Image 1 turned by k quarter turns (torch.rot90), k < turns: each turn matched at half
+        the side (``ROTATION_SEARCH_SCALE``), the turn with the most matches per pair matched at
+        full size and its keypoints1 turned back to image 1's frame. About 1.6x one matching
+        instead of 4x; a pair whose upright turn wins gets exactly the upright matches."""
         h1, w1 = data["image1"].shape[-2:]
         b = data["image0"].shape[0]
-        outs = []
-        for k in range(turns):
-            turned = {key: v for key, v in data.items() if key in ("image0", "image1", "mask0", "mask1")}
-            for key in ("image1", "mask1"):
-                if turned.get(key) is not None:
-                    turned[key] = torch.rot90(turned[key], k, (-2, -1))
-            out = self._match(turned)
-            out["keypoints1"] = _unturn(out["keypoints1"], k, h1, w1)
-            outs.append(out)
-        counts = torch.stack([torch.bincount(o["batch_ids"], minlength=b) for o in outs])  # (turns, B)
+        small = self._downscaled_inputs(data, ROTATION_SEARCH_SCALE)
+        counts = torch.stack([torch.bincount(self._match(_turned(small, k))["batch_ids"], minlength=b)
+                              for k in range(turns)])  # (turns, B)
         best = counts.argmax(0)
-        picked = [best[o["batch_ids"]] == k for k, o in enumerate(outs)]
-        out = {key: torch.cat([o[key][m] for o, m in zip(outs, picked)])
-               for key in ("keypoints0", "keypoints1", "scores", "batch_ids")}
+        parts = []
+        for k in best.unique().tolist():
+            out = self._match(_turned(data, k))
+            out["keypoints1"] = _unturn(out["keypoints1"], k, h1, w1)
+            parts.append({key: v[best[out["batch_ids"]] == k] for key, v in out.items()
+                          if key in ("keypoints0", "keypoints1", "scores", "batch_ids")})
+        out = {key: torch.cat([part[key] for part in parts]) for key in parts[0]}
         order = torch.argsort(out["batch_ids"], stable=True)
         out = {key: v[order] for key, v in out.items()}
         out["rotation1"] = best
         data.update(out)
         return out
 
-    def _forward_downscaled(self, data: dict, factor: float, return_heatmaps: bool) -> dict:
+    def _downscaled_inputs(self, data: dict, factor: float) -> dict:
         small = {}
         for i in "01":
             img = data[f"image{i}"]
@@ -363,6 +374,10 @@ class SGFormer(nn.Module):
                                                align_corners=False)
             if data.get(f"mask{i}") is not None:
                 small[f"mask{i}"] = F.interpolate(data[f"mask{i}"][:, None].float(), size=size)[:, 0] > 0.5
+        return small
+
+    def _forward_downscaled(self, data: dict, factor: float, return_heatmaps: bool) -> dict:
+        small = self._downscaled_inputs(data, factor)
         logger.warning("Downscaling the inputs by %.3f to stay within max_coarse_tokens.", factor)
         out = self._match(small, return_heatmaps)
         for i in "01":
