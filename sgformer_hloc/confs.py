@@ -13,7 +13,7 @@ Model options: ``weights`` = "demo" (shipped checkpoint), a checkpoint path, or 
 initialisation, for tests); ``preset`` None takes the preset stored in the checkpoint;
 ``match_threshold`` the coarse confidence threshold; ``max_num_matches`` keeps the top-k matches;
 ``rotation_search`` 4 also matches each pair with one image turned by 90, 180 and 270 deg and keeps
-the turn with the most matches (photos without an up direction, e.g. aerial; 4x the time).
+the turn with the most matches (photos without an up direction, e.g. aerial; about 1.9x the time).
 
 Differences from hloc's LoFTR confs: ``sgformer_superpoint`` writes to its own ``output`` name
 (hloc's ``loftr_superpoint`` reuses ``matches-loftr_aachen``, which would mix two runs in one file).
@@ -34,7 +34,7 @@ MODEL_DEFAULTS: dict[str, Any] = {
     "preset": None,
     "match_threshold": 0.2,
     "max_num_matches": None,
-    "rotation_search": 1,  # 4: also match image 1 turned by 90/180/270 deg (aerial photos; 4x the time)
+    "rotation_search": 1,  # 4: also match image 1 turned by 90/180/270 deg (aerial photos; about 1.9x the time)
 }
 PREPROCESSING_DEFAULTS: dict[str, Any] = {"grayscale": True, "resize_max": 1024, "dfactor": 16}
 

@@ -14,7 +14,7 @@ For hloc users who keep their own conf files::
 
 _model = {"name": "sgformer", "weights": "demo", "preset": None, "match_threshold": 0.2,
           "max_num_matches": None,
-          "rotation_search": 1}  # 4: also match each pair turned by 90/180/270 deg (aerial; 4x the time)
+          "rotation_search": 1}  # 4: also match each pair turned by 90/180/270 deg (aerial; about 1.9x the time)
 _preprocessing = {"grayscale": True, "resize_max": 1024, "dfactor": 16}
 
 confs = {

@@ -87,7 +87,7 @@ default_conf: dict = {
     "stem_fine_temperature": 0.05,  # the stem-alone window softmax at initialisation
     "stem_cache_mb": 2048,  # inference: each image's stem map kept for its later pairs (0: off)
     # inference, not in the paper: image 1 matched upright only (1) or also turned by 90, 180 and 270
-    # deg (4), keeping per pair the turn with the most matches (4x the cost; for aerial and other
+    # deg (4), keeping per pair the turn with the most matches (about 1.9x the time; for aerial and other
     # photos without an up direction, which no part of the network is trained to be invariant to)
     "rotation_search": 1,
 }
@@ -344,7 +344,7 @@ class SGFormer(nn.Module):
     def _match_turned(self, data: dict, turns: int) -> dict:
         """Image 1 turned by k quarter turns (torch.rot90), k < turns: each turn matched at half
         the side (``ROTATION_SEARCH_SCALE``), the turn with the most matches per pair matched at
-        full size and its keypoints1 turned back to image 1's frame. About 1.6x one matching
+        full size and its keypoints1 turned back to image 1's frame. 1.85x one matching at 640 px
         instead of 4x; a pair whose upright turn wins gets exactly the upright matches."""
         h1, w1 = data["image1"].shape[-2:]
         b = data["image0"].shape[0]
