@@ -8,16 +8,15 @@ machine rebuilds bit for bit, and stores the optimizer moments at half width:
 - AdamW's ``exp_avg`` / ``exp_avg_sq`` in bfloat16 (float32's range, so small second moments do not
   underflow as they would in float16; 8 bits of mantissa). ``Optimizer.load_state_dict`` casts them
   back to the parameters' float32. Resuming from the kept file therefore continues the run with
-  moments rounded to a relative 2**-9, which shifts the next step's update by at most that fraction
-  (tests/test_stem.py bounds the parameter difference after resuming); the model's own weights stay
-  float32 and exact.
+  moments rounded to a relative 2**-9; the resumed weights drift off an uninterrupted run's by a
+  small fraction of the learning rate (measured 3.7e-5 after two steps at lr 1e-3;
+  tests/test_stem.py bounds it at lr / 10). The model's own weights stay float32 and exact.
 
 For ``tiny_disk`` this takes the kept file from 36.5 MB (the full ``last.pt``) to about 21 MB.
 """
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +25,6 @@ from torch import nn
 
 from .. import io as hio
 from ..model.stem import restore_frozen, state_digest
-
-logger = logging.getLogger(__name__)
 
 FROZEN_PREFIX = "stem."
 MOMENTS = ("exp_avg", "exp_avg_sq")

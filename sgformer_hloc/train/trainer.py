@@ -20,7 +20,6 @@ Per step (docs/data_contract.md): ``compute_supervision_coarse`` -> ``model(data
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import logging
 import math
@@ -40,6 +39,7 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from .. import distributed
+from ..model.stem import state_digest
 from . import campaign, supervision
 from .config import load_config
 from .stem_cache import TrainStemCache
@@ -120,14 +120,7 @@ def param_digest(model: nn.Module) -> str:
     """SHA-256 of all parameters (bitwise identity check across DDP ranks). Buffers are left out:
     DDP broadcasts rank 0's BatchNorm statistics before each forward, so after the last step every
     rank holds the running statistics of its own batch (rank 0's are the ones saved)."""
-    h = hashlib.sha256()
-    for name, t in model.named_parameters():
-        h.update(name.encode())
-        flat = t.detach().cpu().reshape(-1)
-        if flat.dtype == torch.bfloat16:  # numpy has no bfloat16
-            flat = flat.view(torch.int16)
-        h.update(flat.numpy().tobytes())
-    return h.hexdigest()
+    return state_digest(dict(model.named_parameters()))
 
 
 def to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]:
