@@ -6,11 +6,11 @@ them alike. Rows:
 
 - ``loftr``, ``sgformer-outdoor``, ``sgformer-tiny``: random weights on one rendered gray pair.
   Random weights find no coarse match, so their fine stages cost nothing here.
-- ``sgformer-tiny:demo``: the shipped weights (``demo.pt``) on a real pair (the MegaDepth
+- ``sgformer-tiny:v2``: the shipped ``tiny`` weights (``v2.pt``) on a real pair (the MegaDepth
   sample pair of ../shared/data, else a rendered town square), both images centre-cropped to
   the size's aspect and resized to it: coarse and fine matching do real work.
-- ``sgformer-tiny_disk``: the frozen-stem preset on the same real pair (weights: the kept campaign
-  stage ``campaign/disk_tiny_cpu.pt``, else the stem alone), both stem maps computed;
+- ``sgformer-tiny_disk``: the frozen-stem preset on the same real pair (the shipped ``demo.pt``),
+  both stem maps computed;
   ``sgformer-tiny_disk+cache20``: per pair in a run where each image is in 20 pairs (the per-image
   stem cache: 2 maps per 20 pairs).
 - ``xfeat``, ``disk_lg`` (when installed, see README "Baselines"): ``match()`` on the same real
@@ -56,14 +56,12 @@ import numpy as np
 import sgformer_hloc  # (before torch: huge pages for every model, see its __init__)
 import torch
 
-MODELS = ("loftr", "sgformer-outdoor", "sgformer-tiny", "sgformer-tiny:demo")
+MODELS = ("loftr", "sgformer-outdoor", "sgformer-tiny", "sgformer-tiny:v2")
 PEERS = ("xfeat", "disk_lg")
-# the frozen-stem preset on the real pair (weights: the kept campaign stage, else the stem-alone
-# initialisation); "+cache20": per pair in a run where every image is in 20 pairs, i.e. one call
+# the frozen-stem preset on the real pair (the shipped demo.pt); "+cache20": per pair in a run where every image is in 20 pairs, i.e. one call
 # = 20 forwards of the pair with the per-image stem cache cleared first (2 stem maps per 20 pairs,
 # as N images in 20 pairs each give 10 N pairs and N maps), timed and counted per pair
 STEM_MODELS = ("sgformer-tiny_disk", "sgformer-tiny_disk+cache20")
-STEM_WEIGHTS = Path(__file__).resolve().parents[1] / "campaign" / "disk_tiny_cpu.pt"
 PAIRS_PER_IMAGE = 20
 
 
@@ -81,8 +79,7 @@ def build(name: str) -> tuple[torch.nn.Module, dict[str, torch.nn.Module]]:
         return model, parts
     if name.startswith("sgformer-tiny_disk"):
         cache = {} if name.endswith("+cache20") else {"stem_cache_mb": 0}
-        model = (sgformer_hloc.build_model(weights=STEM_WEIGHTS, **cache) if STEM_WEIGHTS.is_file() else
-                 sgformer_hloc.model.stem_model_from("demo", "tiny_disk", **cache))
+        model = sgformer_hloc.build_model(weights="demo", **cache)
     else:
         preset, _, weights = name.split("-")[1].partition(":")
         model = (sgformer_hloc.build_model(weights=weights) if weights else
@@ -296,9 +293,8 @@ def bench_size(names: list[str], width: int, height: int, threads: list[int], ru
             med = statistics.median(times[n])
             module = built[n][2]
             params = f"{sum(p.numel() for p in module.parameters()) / 1e6:.2f} M" if module is not None else "-"
-            what = ("shipped, real" if ":" in n else "pretrained, real" if n in PEERS else
-                    "campaign stage, real" if n in STEM_MODELS and STEM_WEIGHTS.is_file() else
-                    "stem alone, real" if n in STEM_MODELS else "random, rendered")
+            what = ("shipped, real" if ":" in n or n in STEM_MODELS else "pretrained, real" if n in PEERS
+                    else "random, rendered")
             ratio = f"{med / base:.2f}" if base else "-"
             gf = flops[n] / 1e9 if flops[n] is not None else None
             cols = (f"{gf:.1f} | {gf / med:.1f} | {100 * gf / med / mm:.0f}%" if gf is not None else "- | - | -")

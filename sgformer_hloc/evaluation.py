@@ -37,6 +37,7 @@ from tqdm import tqdm
 from . import __version__
 from . import io as hio
 from . import matchers
+from .model import resolve_weights
 from .progress import progress
 
 logger = logging.getLogger(__name__)
@@ -115,7 +116,7 @@ def parse_methods(text: str | Sequence[str]) -> list[Method]:
                 raise matchers.MatcherError(str(err)) from None
         path = None
         if weights:
-            path = Path(weights).expanduser().resolve()
+            path = resolve_weights(weights).expanduser().resolve()  # "v2": the shipped file
             if not path.is_file():
                 raise matchers.MatcherError(f"{spec}: weights file not found: {path}")
         methods.append(Method(spec, name, preset, str(path) if path else None,

@@ -10,7 +10,8 @@ Keypoints are in original-image pixels in the **hloc frame** (pixel centres at i
 coordinates). Specs (``NAME[@PRESET][:WEIGHTS]``):
 
 - ``sgformer`` / ``sgformer:PATH``: SGFormer with the shipped demo weights
-  (``sgformer_hloc/weights/demo.pt``) or a checkpoint; ``sgformer@tiny`` / ``sgformer@outdoor``:
+  (``sgformer_hloc/weights/demo.pt``, preset ``tiny_disk``) or a checkpoint; ``sgformer:v2``: the
+  earlier shipped ``tiny`` weights (``v2.pt``, no stem); ``sgformer@tiny`` / ``sgformer@outdoor``:
   a randomly initialised preset (tests, timing). ``match_threshold`` is the coarse confidence
   threshold.
 - ``sift``: OpenCV SIFT, mutual nearest neighbours with Lowe's ratio test (``match_threshold`` =
@@ -44,7 +45,7 @@ import numpy as np
 from . import baselines
 from .io import file_sha256
 from .matcher import Matcher, MatcherError, TorchMatcher, prepare_image, rescale_keypoints
-from .model import build_model, match_pair
+from .model import build_model, match_pair, resolve_weights
 
 logger = logging.getLogger(__name__)
 
@@ -112,6 +113,8 @@ class SGFormerMatcher(TorchMatcher):
                     "`python -m sgformer_hloc.train`), or 'sgformer@tiny' / 'sgformer@outdoor' for a "
                     "randomly initialised preset (meaningless matches; tests and timing only).")
             weights = str(DEMO_WEIGHTS)
+        if weights is not None:  # a named file ("sgformer:v2": the shipped model without a stem) or a path
+            weights = str(resolve_weights(weights))
         if weights is not None and not Path(weights).is_file():
             raise MatcherError(f"SGFormer checkpoint not found: {weights}")
         overrides = {} if match_threshold is None else {"match_threshold": float(match_threshold)}

@@ -1,8 +1,8 @@
 """The fast inference paths compute what the plain ones do: same matches, same weights.
 
 ``tests/data/demo_matches_v1.npz`` holds a rendered pair (240x320 and 320x240: padding and
-masks are exercised) and the matches ``demo.pt`` gave on it before any speed work (commit
-902f4fb); every path must still give them.
+masks are exercised) and the matches the v2 weights (then ``demo.pt``, now ``v2.pt``) gave on it
+before any speed work (commit 902f4fb); every path must still give them.
 """
 
 import shutil
@@ -24,7 +24,7 @@ from conftest import run_python
 warnings.filterwarnings("ignore", message="SGFormer built with random weights")
 
 FIXTURE = Path(__file__).parent / "data" / "demo_matches_v1.npz"
-HAS_DEMO = (Path(sg.__file__).parent / "weights" / "demo.pt").is_file()
+HAS_V2 = (Path(sg.__file__).parent / "weights" / "v2.pt").is_file()
 HAS_CXX = any(shutil.which(c) for c in ("g++", "c++", "clang++"))
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -38,11 +38,11 @@ def assert_same_matches(out: dict, ref) -> None:
     assert np.abs(out["scores"] - ref["scores"]).max() <= 1e-4
 
 
-@pytest.mark.skipif(not HAS_DEMO, reason="sgformer_hloc/weights/demo.pt not trained yet")
+@pytest.mark.skipif(not HAS_V2, reason="sgformer_hloc/weights/v2.pt is not in this checkout")
 @pytest.mark.parametrize("fast", [True, False])
-def test_demo_weights_give_the_matches_recorded_before(fast):
+def test_v2_weights_give_the_matches_recorded_before(fast):
     ref = np.load(FIXTURE)
-    model = sg.build_model(weights="demo", fast_inference=fast)
+    model = sg.build_model(weights="v2", fast_inference=fast)
     assert_same_matches(match_pair(model, ref["image0"], ref["image1"]), ref)
 
 
@@ -101,10 +101,10 @@ def test_runtime_keys_are_never_taken_from_a_checkpoint(tmp_path):
 
 
 @pytest.mark.skipif(not HAS_CXX, reason="torch.compile needs a C++ compiler")
-@pytest.mark.skipif(not HAS_DEMO, reason="sgformer_hloc/weights/demo.pt not trained yet")
+@pytest.mark.skipif(not HAS_V2, reason="sgformer_hloc/weights/v2.pt is not in this checkout")
 def test_compiled_tiny_gives_the_recorded_matches():
     ref = np.load(FIXTURE)
-    model = sg.build_model(weights="demo", compile=True)
+    model = sg.build_model(weights="v2", compile=True)
     assert_same_matches(match_pair(model, ref["image0"], ref["image1"]), ref)
     assert model.compile_backbone()  # compiled, not a silent fallback
 

@@ -41,7 +41,7 @@ def pair() -> tuple[torch.Tensor, torch.Tensor]:
 @pytest.fixture(scope="module")
 def stem_model():
     torch.set_num_threads(1)
-    return stem_model_from("demo", "tiny_disk", match_threshold=0.1, stem_cache_mb=0)
+    return stem_model_from("v2", "tiny_disk", match_threshold=0.1, stem_cache_mb=0)
 
 
 def _stem_alone(model, img0: torch.Tensor, img1: torch.Tensor) -> dict[str, np.ndarray]:
@@ -89,8 +89,8 @@ def test_fused_model_at_initialisation_matches_as_the_stem_alone(stem_model, pai
 
 @torch.inference_mode()
 def test_stem_cache_gives_identical_outputs(pair):
-    cached = stem_model_from("demo", "tiny_disk")
-    plain = stem_model_from("demo", "tiny_disk", stem_cache_mb=0)
+    cached = stem_model_from("v2", "tiny_disk")
+    plain = stem_model_from("v2", "tiny_disk", stem_cache_mb=0)
     assert plain.stem_cache is None and cached.stem_cache is not None
     third = torch.flip(pair[1], dims=[-1]).contiguous()
     for a, b in ((pair[0], pair[1]), (pair[0], third), (third, pair[1])):  # each image in two pairs
@@ -138,7 +138,7 @@ def test_stage_resumes_from_the_kept_checkpoint(tmp_path):
 
     def cfg(out: Path, **over) -> dict:
         base = {"seed": 1, "output_dir": str(out), "num_threads": 1,
-                "init_weights": str(sgformer_hloc.model.WEIGHTS_DIR / "demo.pt"),
+                "init_weights": str(sgformer_hloc.model.WEIGHTS_DIR / "v2.pt"),
                 "model": {"preset": "tiny_disk"},
                 "data": {"train": [{"type": "homography", "images": str(images), "size": 96}],
                          "n_samples_per_subset": 20},
@@ -166,13 +166,13 @@ def test_stage_resumes_from_the_kept_checkpoint(tmp_path):
     # lr / 10, a tenth of one step's move
     worst = max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
     assert 0 < worst <= 1e-4
-    other = stem_model_from("demo", "tiny_disk")
+    other = stem_model_from("v2", "tiny_disk")
     with torch.no_grad():
         next(other.stem.parameters()).add_(1.0)
     with pytest.raises(ValueError, match="other frozen stem weights"):
         campaign.load_stage(keep, other)
     # only SGFormer's parts trained: the stem is DISK's published weights still
-    init = stem_model_from("demo", "tiny_disk")
+    init = stem_model_from("v2", "tiny_disk")
     for k, v in init.state_dict().items():
         if k.startswith("stem."):
             assert torch.equal(v, b[k]), k

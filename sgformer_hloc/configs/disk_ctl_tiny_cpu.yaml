@@ -1,10 +1,10 @@
-# Control of disk_tiny_cpu: the same recipe (init demo.pt v2, data, schedule, stages, seed)
+# Control of disk_tiny_cpu: the same recipe (init v2.pt, data, schedule, stages, seed)
 # without the stem (preset tiny), so that the difference between the two is the stem alone.
 #
 #   python -m sgformer_hloc.train --config disk_ctl_tiny_cpu   # one stage -> runs/disk_ctl_tiny_cpu/final.pt
 base: v3_control_tiny_cpu
 output_dir: runs/disk_ctl_tiny_cpu
-init_weights: sgformer_hloc/weights/demo.pt
+init_weights: sgformer_hloc/weights/v2.pt
 model:
   preset: tiny
 data:

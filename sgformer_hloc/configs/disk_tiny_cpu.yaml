@@ -1,5 +1,5 @@
 # Frozen-stem campaign: tiny's SGFormer over a frozen DISK stem (preset tiny_disk, model/stem.py),
-# SGFormer's parts from demo.pt v2, the stem from DISK's published weights, the fusion starting at
+# SGFormer's parts from v2.pt, the stem from DISK's published weights, the fusion starting at
 # zero (the model starts as the stem alone). v2's data (13 photos' strong-viewpoint homographies and
 # 3 rendered scenes), cosine over 4,000 steps, run in stages of 1,000 steps on one thread; each
 # stage's last.pt is kept in the repository (campaign/), so the next stage resumes on any machine:
@@ -9,7 +9,7 @@
 # Its control, the same recipe without the stem: disk_ctl_tiny_cpu.
 base: v3_control_tiny_cpu
 output_dir: runs/disk_tiny_cpu
-init_weights: sgformer_hloc/weights/demo.pt
+init_weights: sgformer_hloc/weights/v2.pt
 model:
   preset: tiny_disk
 data:

@@ -1,4 +1,4 @@
-# CPU demo recipe, stage 2 (demo.pt v2): fine-tunes stage 1 (homography_tiny_cpu, run first) on
+# CPU demo recipe, stage 2 (v2.pt): fine-tunes stage 1 (homography_tiny_cpu, run first) on
 # harder viewpoints -- HPatches-v-like ranges: in-plane rotation to 30 deg, zoom 0.6-1.7, corner
 # jitter 18 % -- and on more up-sampled (blurrier) crops, with the same data mix. One thread; about
 # 100 minutes on a 2-core CPU shared with one other single-thread job.

@@ -1,11 +1,11 @@
 # v3 campaign: the same-budget control of v3_photos_tiny_cpu. v2's data (homography_tiny_cpu_ft:
-# 13 photos + 3 rendered scenes), the same init (demo.pt v2), optimizer, schedule and steps, so
+# 13 photos + 3 rendered scenes), the same init (v2.pt), optimizer, schedule and steps, so
 # that the difference to v3_photos_tiny_cpu is the new data alone.
 #
 #   python -m sgformer_hloc.train --config v3_control_tiny_cpu         # -> runs/v3_control_tiny_cpu/final.pt
 base: homography_tiny_cpu_ft
 output_dir: runs/v3_control_tiny_cpu
-init_weights: sgformer_hloc/weights/demo.pt
+init_weights: sgformer_hloc/weights/v2.pt
 data:
   train:
     - type: homography

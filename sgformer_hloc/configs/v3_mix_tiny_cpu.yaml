@@ -1,5 +1,5 @@
 # v3 campaign, third recipe (CPU, one thread, 95 minutes at 2.4 s/step, resumable: rerun the same command).
-# One stage from demo.pt v2 that mixes, from its first step, what the two earlier v3 stages pulled
+# One stage from v2.pt that mixes, from its first step, what the two earlier v3 stages pulled
 # apart: v2's stage-2 data (strong-viewpoint homographies of the 13 phototourism photos: the
 # temple / maupertuis accuracy of v2) beside the teacher pairs (real multi-view geometry: the
 # MegaDepth gain of v3_real), with the Debian photos and the richer renders as in v3_real. lr 1.5e-4

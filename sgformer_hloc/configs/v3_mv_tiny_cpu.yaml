@@ -1,4 +1,4 @@
-# v3 campaign: real pairs supervised by many-view models (CPU, one thread, resumable). From demo.pt
+# v3 campaign: real pairs supervised by many-view models (CPU, one thread, resumable). From v2.pt
 # v2: v3_mvctl_tiny_cpu's data (v2's stage-2 homographies and rendered scenes) plus pairs whose
 # correspondences are the shared 3D points of COLMAP models of the training scenes (points seen in
 # >= 3 views, reprojection error <= 1 px; 400 of each epoch's 1,450 samples). Same steps, seed and

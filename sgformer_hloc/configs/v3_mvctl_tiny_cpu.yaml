@@ -1,12 +1,12 @@
 # v3 campaign, the many-view source's control (CPU, one thread, resumable: rerun the same command).
-# From demo.pt v2, v2's stage-2 data only (strong-viewpoint homographies of the 13 phototourism
+# From v2.pt, v2's stage-2 data only (strong-viewpoint homographies of the 13 phototourism
 # photos, v2's rendered scenes) at a low learning rate: what the steps alone do. v3_mv_tiny_cpu is
 # this recipe plus the many-view pairs, at the same steps, seed and schedule (MODEL_CARD.md).
 #
 #   python -m sgformer_hloc.train --config v3_mvctl_tiny_cpu          # -> runs/v3_mvctl_tiny_cpu/final.pt
 base: homography_tiny_cpu_ft
 output_dir: runs/v3_mvctl_tiny_cpu
-init_weights: sgformer_hloc/weights/demo.pt
+init_weights: sgformer_hloc/weights/v2.pt
 data:
   train:
     - type: homography

@@ -1,5 +1,5 @@
 # v3 campaign, stage 1 (CPU, one thread, about 60-80 minutes, resumable: rerun the same command).
-# Fine-tunes demo.pt v2 with real-world knowledge (MODEL_CARD.md lists every source and licence):
+# Fine-tunes v2.pt with real-world knowledge (MODEL_CARD.md lists every source and licence):
 # - freely licensed photographs from Debian packages as homography / illumination pairs, beside
 #   v2's photos, collected by
 #     python -m sgformer_hloc.train.data.collect --from /usr/share/backgrounds /usr/share/wallpapers ... --out runs/photos_v3
@@ -15,7 +15,7 @@
 # scikit-image's photos and every reserved evaluation set stay out (benchmarks/accuracy.py).
 base: homography_tiny_cpu_ft
 output_dir: runs/v3_photos_tiny_cpu
-init_weights: sgformer_hloc/weights/demo.pt
+init_weights: sgformer_hloc/weights/v2.pt
 data:
   train:
     - type: homography

@@ -11,7 +11,7 @@
 #
 #   python -m sgformer_hloc.train --config v3_real_tiny_cpu            # -> runs/v3_real_tiny_cpu/final.pt
 #
-# Same init (demo.pt v2), optimizer and schedule as v3_photos_tiny_cpu and v3_control_tiny_cpu.
+# Same init (v2.pt), optimizer and schedule as v3_photos_tiny_cpu and v3_control_tiny_cpu.
 base: v3_photos_tiny_cpu
 output_dir: runs/v3_real_tiny_cpu
 data:

@@ -9,7 +9,7 @@
 #     python -m sgformer_hloc.train.data.teacher ... --out runs/teacher_labels     # see v3_real_tiny_cpu
 #
 #   python -m sgformer_hloc.train --config v3_soup_tiny_cpu            # -> runs/v3_soup_tiny_cpu/final.pt
-#   python -m sgformer_hloc.train.soup sgformer_hloc/weights/demo.pt runs/v3_soup_tiny_cpu/final.pt \
+#   python -m sgformer_hloc.train.soup sgformer_hloc/weights/v2.pt runs/v3_soup_tiny_cpu/final.pt \
 #       --out runs/v3_soup_tiny_cpu/soup.pt                             # alpha 0.5
 base: v3_real_tiny_cpu
 output_dir: runs/v3_soup_tiny_cpu

@@ -1,4 +1,4 @@
-# v3 campaign: the teacher pairs grown to >= 2,000 (CPU, one thread, resumable). From demo.pt v2:
+# v3 campaign: the teacher pairs grown to >= 2,000 (CPU, one thread, resumable). From v2.pt:
 # v3_mvctl_tiny_cpu's data (v2's stage-2 homographies and rendered scenes) plus the teacher-labelled
 # real pairs of the training scenes (400 of each epoch's 1,450 samples, as the many-view source of
 # v3_mv_tiny_cpu). Same steps, seed and schedule as the control. The labels (MODEL_CARD.md names

@@ -17,7 +17,9 @@ from .sgformer import ARCH_KEYS, PRESETS, RUNTIME_KEYS, SGFormer, check_runtime,
 logger = logging.getLogger(__name__)
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
-NAMED_WEIGHTS = {"demo": "demo.pt"}
+# "demo": the shipped SGFormer (tiny_disk, stage 2 of the frozen-stem campaign); "v2": the earlier
+# shipped tiny model without a stem, the campaign's starting point and the tiny preset's weights.
+NAMED_WEIGHTS = {"demo": "demo.pt", "v2": "v2.pt"}
 CHECKPOINT_FORMAT = 1
 
 
@@ -26,7 +28,7 @@ class CheckpointError(RuntimeError):
 
 
 def resolve_weights(weights: str | Path) -> Path:
-    """Map a named checkpoint ("demo") to its shipped file; other values are paths."""
+    """Map a named checkpoint ("demo", "v2") to its shipped file; other values are paths."""
     if isinstance(weights, str) and weights in NAMED_WEIGHTS:
         path = WEIGHTS_DIR / NAMED_WEIGHTS[weights]
         if not path.is_file():
@@ -108,7 +110,8 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
     Args:
         preset: "outdoor" or "tiny". With ``weights`` the preset comes from the checkpoint (a
             different preset given here is an error); with neither, "outdoor".
-        weights: "demo" (shipped), a checkpoint path, or None for random initialisation (warns).
+        weights: "demo" (shipped, ``tiny_disk``), "v2" (shipped ``tiny``), a checkpoint path, or None
+            for random initialisation (warns).
         overrides: conf keys, e.g. ``match_threshold=0.1`` or ablation keys ``tsa_attention="linear"``.
     """
     check_runtime(overrides)
@@ -138,7 +141,7 @@ def build_model(preset: str | None = None, weights: str | Path | None = None, **
 
 def stem_model_from(weights: str | Path, preset: str, **overrides) -> SGFormer:
     """A stem preset (``tiny_disk``) whose SGFormer parts come from a checkpoint of the same
-    SGFormer without a stem (``demo.pt``: v2) and whose stem is DISK's published weights; the
+    SGFormer without a stem (``"v2"``) and whose stem is DISK's published weights; the
     fusion starts at zero (stem.py), so the result matches as the stem alone does."""
     state, conf, _ = load_checkpoint(weights)
     with warnings.catch_warnings():
