@@ -58,9 +58,10 @@ import torch
 
 MODELS = ("loftr", "sgformer-outdoor", "sgformer-tiny", "sgformer-tiny:v2")
 PEERS = ("xfeat", "disk_lg")
-# the frozen-stem preset on the real pair (the shipped demo.pt); "+cache20": per pair in a run where every image is in 20 pairs, i.e. one call
-# = 20 forwards of the pair with the per-image stem cache cleared first (2 stem maps per 20 pairs,
-# as N images in 20 pairs each give 10 N pairs and N maps), timed and counted per pair
+# the frozen-stem preset on the real pair (the shipped demo.pt); "+cache20": per pair in a run
+# where every image is in 20 pairs, i.e. one call = 20 forwards of the pair with the per-image
+# stem cache cleared first (2 stem maps per 20 pairs, as N images in 20 pairs each give 10 N pairs
+# and N maps), timed and counted per pair
 STEM_MODELS = ("sgformer-tiny_disk", "sgformer-tiny_disk+cache20")
 PAIRS_PER_IMAGE = 20
 

@@ -115,8 +115,8 @@ class SGFormerMatcher(TorchMatcher):
             weights = str(DEMO_WEIGHTS)
         if weights is not None:  # a named file ("sgformer:v2": the shipped model without a stem) or a path
             weights = str(resolve_weights(weights))
-        if weights is not None and not Path(weights).is_file():
-            raise MatcherError(f"SGFormer checkpoint not found: {weights}")
+            if not Path(weights).is_file():
+                raise MatcherError(f"SGFormer checkpoint not found: {weights}")
         overrides = {} if match_threshold is None else {"match_threshold": float(match_threshold)}
         overrides.update(spec_overrides(spec))
         if weights is None:
