@@ -41,6 +41,7 @@ STEM_DIM = 128
 # DISK's U-Net of kornia.feature.DISK (kornia/feature/disk/disk.py)
 DISK_UNET = {"in_features": 3, "size": 5, "down": [16, 32, 64, 64, 64], "up": [64, 64, 64, STEM_DIM + 1]}
 STEM_DIVISOR = 16  # the U-Net's four 2x poolings
+FROZEN_PREFIX = "stem."  # the frozen stem's keys in an SGFormer state dict (SGFormer.stem)
 
 
 def pretrained_disk_path() -> Path:
@@ -109,7 +110,7 @@ def restore_frozen(state: dict[str, Tensor], info: dict | None,
     if frozen is None:
         disk = DiskStem()
         disk.load_pretrained()
-        frozen = {f"stem.{k}": v for k, v in disk.state_dict().items()}
+        frozen = {FROZEN_PREFIX + k: v for k, v in disk.state_dict().items()}
     if state_digest(frozen) != info["frozen_sha256"]:
         raise ValueError("the checkpoint was kept over other frozen stem weights (stem.*) than these: "
                          "load it with the stem it was trained on")

@@ -24,9 +24,8 @@ import torch
 from torch import nn
 
 from .. import io as hio
-from ..model.stem import restore_frozen, state_digest
+from ..model.stem import FROZEN_PREFIX, restore_frozen, state_digest
 
-FROZEN_PREFIX = "stem."
 MOMENTS = ("exp_avg", "exp_avg_sq")
 
 
